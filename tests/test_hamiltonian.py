@@ -1,0 +1,75 @@
+"""The Hamiltonian of Appendix B and its two force paths."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from tdlm_lightning.hamiltonian import TdlmState, analytic_forces, autograd_forces, layer_energies
+
+
+def numpy_energies(state: TdlmState, images, labels) -> np.ndarray:
+    """E_l written as the explicit sums over mu and i of Appendix B, one replica at a time."""
+    S, J_in, J_mid, J_out = (t.numpy() for t in state)
+    R, L = J_in.shape[0], S.shape[0] + 1
+    out = np.zeros((R, L))
+    for a in range(R):
+        spins = [images.numpy()] + [S[l, a] for l in range(L - 1)] + [labels.numpy()]
+        weights = [J_in[a]] + [J_mid[l, a] for l in range(L - 2)] + [J_out[a]]
+        for l in range(1, L + 1):
+            total = 0.0
+            for mu in range(spins[l].shape[0]):
+                for i in range(spins[l].shape[1]):
+                    field = sum(weights[l - 1][i, j] * spins[l - 1][mu, j] for j in range(spins[l - 1].shape[1]))
+                    total += (spins[l][mu, i] - np.tanh(field)) ** 2
+            out[a, l - 1] = np.sqrt(total)
+    return out
+
+
+def test_energy_matches_the_explicit_sums(make_state):
+    state, images, labels = make_state(depth=4, replicas=2, n_train=5, width=3, n_input=6)
+    np.testing.assert_allclose(layer_energies(state, images, labels).numpy(), numpy_energies(state, images, labels),
+                               rtol=1e-12)
+
+
+@pytest.mark.parametrize("depth", [2, 3, 6])
+def test_analytic_forces_agree_with_autograd_to_round_off(make_state, depth):
+    state, images, labels = make_state(depth=depth, replicas=3, n_train=9, width=5, n_input=13, seed=depth)
+    e_analytic, g_analytic = analytic_forces(state, images, labels)
+    e_auto, g_auto = autograd_forces(state, images, labels)
+    torch.testing.assert_close(e_analytic, e_auto, rtol=1e-13, atol=1e-13)
+    for name, a, b in zip(TdlmState._fields, g_analytic, g_auto):
+        assert a.shape == b.shape, name
+        torch.testing.assert_close(a, b, rtol=1e-12, atol=1e-13, msg=name)
+
+
+def test_zero_residual_layer_gives_zero_force_and_no_nan(make_state):
+    state, images, labels = make_state(depth=3, replicas=2, n_train=4, width=3, n_input=20)
+    # Saturate layer 1: images all +1 and J_1 = 0.99 give fields of 19.8, tanh = 1 exactly in
+    # float64, and S_1 = 1 makes its residual exactly zero.
+    images = torch.ones_like(images)
+    state = state._replace(J_in=torch.full_like(state.J_in, 0.99))
+    S = state.S.clone()
+    S[0] = 1.0
+    state = state._replace(S=S)
+    for path in (analytic_forces, autograd_forces):
+        energies, grads = path(state, images, labels)
+        assert torch.all(energies[:, 0] == 0)
+        assert all(torch.isfinite(g).all() for g in grads)
+    e_a, g_a = analytic_forces(state, images, labels)
+    e_b, g_b = autograd_forces(state, images, labels)
+    for a, b in zip(g_a, g_b):
+        torch.testing.assert_close(a, b, rtol=1e-12, atol=1e-13)
+
+
+def test_forces_point_downhill(make_state):
+    """A small step against the analytic gradient lowers the total energy at first order."""
+    state, images, labels = make_state(depth=4, replicas=2, n_train=8, width=4, n_input=10, seed=3)
+    energies, grads = analytic_forces(state, images, labels)
+    eps = 1e-6
+    moved = TdlmState(*(x - eps * g for x, g in zip(state, grads)))
+    drop = energies.sum(1) - layer_energies(moved, images, labels).sum(1)
+    expected = eps * sum((g.flatten(1) if g.dim() == 3 else g.transpose(0, 1).flatten(1)).square().sum(1)
+                         for g in grads)
+    torch.testing.assert_close(drop, expected, rtol=1e-4, atol=0)
