@@ -1,0 +1,190 @@
+"""Correlation functions of Appendix E as plain functions on torch tensors.
+
+Layout: R = N_s * N_r replicas, replica-major by sample (replica a belongs to sample
+a // N_r, see `sample_of_replica`). A layer's spins are [R, M, N], its weights [R, N_l, N_{l-1}];
+every function below takes one layer (any trailing shape) unless it says otherwise.
+
+The definitions are the paper's, without self-normalisation: every correlation is a plain
+mean of products over the D non-replica elements, (1/D) sum_k x_k y_k, so c_l(0, t_w) is the
+mean square <S^2> of the t_w snapshot, not 1. Global quantities (c, C, q, Q) are the plain mean
+over layers (`global_average`): hidden layers 1..L-1 for spins, layers 1..L for weights.
+
+Sums over D are accumulated in float64 whatever the input dtype (D = M*N reaches ~1e5, where
+a float32 running sum would lose ~sqrt(D) ulps), and results come back in the input dtype.
+No function synchronises with the host.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import torch
+from torch import Tensor
+
+# Elements per partial matrix product in `overlap_matrix`: each block is summed in the input
+# dtype by the BLAS (relative rounding ~ eps * sqrt(block) ~ 4e-6 in float32), and the blocks
+# are added in float64, so the error does not grow with D.
+_OVERLAP_BLOCK = 4096
+
+
+def _check_layout(n_samples: int, n_replicas: int) -> None:
+    for name, value in (("n_samples", n_samples), ("n_replicas", n_replicas)):
+        if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+            raise ValueError(f"{name} must be a positive int, got {value!r}")
+
+
+def _check_overlap(overlap: Tensor, n_samples: int, n_replicas: int) -> None:
+    _check_layout(n_samples, n_replicas)
+    R = n_samples * n_replicas
+    if overlap.shape != (R, R):
+        raise ValueError(
+            f"overlap must have shape [R, R] with R = n_samples * n_replicas = {R}, "
+            f"got {tuple(overlap.shape)}"
+        )
+
+
+def sample_of_replica(n_samples: int, n_replicas: int, device: torch.device | str | None = None) -> Tensor:
+    """Sample index of every replica, [R] int64: replica a = sample * n_replicas + r."""
+    _check_layout(n_samples, n_replicas)
+    return torch.arange(n_samples, device=device).repeat_interleave(n_replicas)
+
+
+def auto_correlation(x: Tensor, x_ref: Tensor) -> Tensor:
+    """Per-replica auto-correlation (1/D) sum_k x_k x_ref_k over the non-replica elements, [R].
+
+    With x = S_l(t + t_w) and x_ref = S_l(t_w) this is c_l(t, t_w); with weights it is C_l.
+    """
+    if x.shape != x_ref.shape:
+        raise ValueError(f"x and x_ref must have the same shape, got {tuple(x.shape)} and {tuple(x_ref.shape)}")
+    if x.dim() < 2:
+        raise ValueError(f"x must be [R, ...] with at least one non-replica dimension, got {tuple(x.shape)}")
+    products = (x * x_ref).reshape(x.shape[0], -1)
+    return products.sum(dim=1, dtype=torch.float64).div_(products.shape[1]).to(x.dtype)
+
+
+def overlap_matrix(x: Tensor) -> Tensor:
+    """Replica overlaps (1/D) x_a . x_b for all pairs, [R, R]: q_l^{ab} for spins, Q_l^{ab} for weights.
+
+    One matrix product per block of `_OVERLAP_BLOCK` elements in the input dtype, blocks summed
+    in float64 (see the module docstring); the diagonal is the mean square of each replica.
+    Under torch.set_float32_matmul_precision("high") CUDA rounds float32 blocks to TF32; that
+    rounding is unbiased, so overlaps move only by a random ~1e-4 / sqrt(D).
+    """
+    if x.dim() < 2:
+        raise ValueError(f"x must be [R, ...] with at least one non-replica dimension, got {tuple(x.shape)}")
+    flat = x.reshape(x.shape[0], -1)
+    total = torch.zeros(flat.shape[0], flat.shape[0], dtype=torch.float64, device=x.device)
+    for block in flat.split(_OVERLAP_BLOCK, dim=1):
+        total += block @ block.T
+    return total.div_(flat.shape[1]).to(x.dtype)
+
+
+def within_sample_pairs(overlap: Tensor, n_samples: int, n_replicas: int) -> Tensor:
+    """The a < b overlaps of replicas of the same sample, [N_s * N_r (N_r - 1) / 2].
+
+    Ordered sample by sample, then (a, b) row-major inside the sample's block.
+    """
+    _check_overlap(overlap, n_samples, n_replicas)
+    a, b = torch.triu_indices(n_replicas, n_replicas, offset=1, device=overlap.device)
+    offset = (torch.arange(n_samples, device=overlap.device) * n_replicas)[:, None]
+    return overlap[(offset + a).flatten(), (offset + b).flatten()]
+
+
+def cross_sample_pairs(overlap: Tensor, n_samples: int, n_replicas: int) -> Tensor:
+    """The a < b overlaps of replicas of different samples, [N_r^2 N_s (N_s - 1) / 2].
+
+    These make the left (different-solid) peak of P(Q_l^{ab}); ordered by sample pair s < s',
+    then (a, b) row-major inside the block of that pair.
+    """
+    _check_overlap(overlap, n_samples, n_replicas)
+    s, s_prime = torch.triu_indices(n_samples, n_samples, offset=1, device=overlap.device)
+    r = torch.arange(n_replicas, device=overlap.device)
+    a = s[:, None, None] * n_replicas + r[None, :, None]
+    b = s_prime[:, None, None] * n_replicas + r[None, None, :]
+    a, b = torch.broadcast_tensors(a, b)
+    return overlap[a.flatten(), b.flatten()]
+
+
+def mean_and_sem(per_sample: Tensor) -> tuple[Tensor, Tensor]:
+    """Mean over independent samples and its standard error std(ddof=1) / sqrt(N_s).
+
+    Samples are the independent units: average replicas within a sample first
+    (`sample_means`, `within_sample_pair_mean`), then call this. With N_s == 1 the standard
+    error is undefined and returned as NaN.
+    """
+    if per_sample.dim() != 1 or per_sample.numel() == 0:
+        raise ValueError(f"per_sample must be a non-empty 1-D tensor, got shape {tuple(per_sample.shape)}")
+    mean = per_sample.mean()
+    n = per_sample.numel()
+    if n == 1:
+        return mean, torch.full_like(mean, float("nan"))
+    return mean, per_sample.std(correction=1) / n**0.5
+
+
+def sample_means(per_replica: Tensor, n_samples: int, n_replicas: int) -> Tensor:
+    """Mean of a per-replica quantity over the replicas of each sample, [N_s].
+
+    For c_l, C_l after the spawn: all N_r replicas of a sample (each correlated with the shared
+    t_w snapshot), then `mean_and_sem` over samples. Before the spawn pass n_replicas = 1.
+    """
+    _check_layout(n_samples, n_replicas)
+    if per_replica.shape != (n_samples * n_replicas,):
+        raise ValueError(
+            f"per_replica must have shape [{n_samples * n_replicas}] (n_samples * n_replicas), "
+            f"got {tuple(per_replica.shape)}"
+        )
+    return per_replica.reshape(n_samples, n_replicas).mean(dim=1)
+
+
+def within_sample_pair_mean(overlap: Tensor, n_samples: int, n_replicas: int) -> tuple[Tensor, Tensor, Tensor]:
+    """q_l (or Q_l): the a < b overlap averaged within each sample, then over samples.
+
+    Returns (mean, sem, per_sample [N_s]); sem is NaN when N_s == 1 (see `mean_and_sem`).
+    Needs n_replicas >= 2, since a sample with one replica has no pair.
+    """
+    _check_layout(n_samples, n_replicas)
+    if n_replicas < 2:
+        raise ValueError(f"n_replicas must be >= 2 to form replica pairs, got {n_replicas}")
+    per_sample = within_sample_pairs(overlap, n_samples, n_replicas).reshape(n_samples, -1).mean(dim=1)
+    mean, sem = mean_and_sem(per_sample)
+    return mean, sem, per_sample
+
+
+def global_average(per_layer: Tensor | Sequence[Tensor]) -> Tensor:
+    """Plain mean over layers: the last dimension of a tensor, or across equal-shape tensors.
+
+    This is how c, C, q, Q follow from c_l, C_l, q_l, Q_l (and q^{ab} from q_l^{ab}); pass
+    hidden layers 1..L-1 for spins and layers 1..L for weights.
+    """
+    stacked = per_layer if isinstance(per_layer, Tensor) else torch.stack(list(per_layer), dim=-1)
+    if stacked.dim() == 0 or stacked.shape[-1] == 0:
+        raise ValueError(f"per_layer must have a non-empty layer dimension, got shape {tuple(stacked.shape)}")
+    return stacked.mean(dim=-1)
+
+
+def sign_internal_representations(images: Tensor, J: Sequence[Tensor]) -> list[Tensor]:
+    """Hidden spins S_1..S_{L-1} of the sign test network of Appendix D, each [R, M_test, N_l].
+
+    S_0 = images [M_test, N_0] (shared by all replicas), S_l = sgn(J_l S_{l-1} / sqrt(N_{l-1}))
+    with sgn(0) := +1, so every entry is exactly +1 or -1. J is the full list J_1..J_L of
+    [R, N_l, N_{l-1}] weights; J_L (the output layer) is only shape-checked. The positive
+    factor 1/sqrt(N_{l-1}) cannot change a sign and is not applied.
+    """
+    if len(J) == 0:
+        raise ValueError("J must hold the weights J_1..J_L, got an empty sequence")
+    if images.dim() != 2:
+        raise ValueError(f"images must be [M_test, N_0], got shape {tuple(images.shape)}")
+    fan_in = images.shape[1]
+    for l, weights in enumerate(J, start=1):
+        if weights.dim() != 3 or weights.shape[0] != J[0].shape[0] or weights.shape[2] != fan_in:
+            raise ValueError(
+                f"J[{l - 1}] (J_{l}) must be [R={J[0].shape[0]}, N_{l}, N_{l - 1}={fan_in}], got {tuple(weights.shape)}"
+            )
+        fan_in = weights.shape[1]
+    spins = images.to(device=J[0].device, dtype=J[0].dtype)
+    hidden = []
+    for weights in J[:-1]:
+        field = spins @ weights.transpose(1, 2)
+        spins = torch.where(field >= 0, 1.0, -1.0).to(field.dtype)
+        hidden.append(spins)
+    return hidden
