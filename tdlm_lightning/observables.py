@@ -106,34 +106,34 @@ def cross_sample_pairs(overlap: Tensor, n_samples: int, n_replicas: int) -> Tens
 
 
 def mean_and_sem(per_sample: Tensor) -> tuple[Tensor, Tensor]:
-    """Mean over independent samples and its standard error std(ddof=1) / sqrt(N_s).
+    """Mean over independent samples (dim 0) and its standard error std(ddof=1) / sqrt(N_s).
 
     Samples are the independent units: average replicas within a sample first
-    (`sample_means`, `within_sample_pair_mean`), then call this. With N_s == 1 the standard
-    error is undefined and returned as NaN.
+    (`sample_means`, `within_sample_pair_mean`), then call this. Trailing dimensions (e.g.
+    layers) are kept. With N_s == 1 the standard error is undefined and returned as NaN.
     """
-    if per_sample.dim() != 1 or per_sample.numel() == 0:
-        raise ValueError(f"per_sample must be a non-empty 1-D tensor, got shape {tuple(per_sample.shape)}")
-    mean = per_sample.mean()
-    n = per_sample.numel()
+    if per_sample.dim() == 0 or per_sample.shape[0] == 0:
+        raise ValueError(f"per_sample must be a non-empty [N_s, ...] tensor, got shape {tuple(per_sample.shape)}")
+    mean = per_sample.mean(dim=0)
+    n = per_sample.shape[0]
     if n == 1:
         return mean, torch.full_like(mean, float("nan"))
-    return mean, per_sample.std(correction=1) / n**0.5
+    return mean, per_sample.std(dim=0, correction=1) / n**0.5
 
 
 def sample_means(per_replica: Tensor, n_samples: int, n_replicas: int) -> Tensor:
-    """Mean of a per-replica quantity over the replicas of each sample, [N_s].
+    """Mean of a per-replica quantity [R, ...] over the replicas of each sample, [N_s, ...].
 
     For c_l, C_l after the spawn: all N_r replicas of a sample (each correlated with the shared
     t_w snapshot), then `mean_and_sem` over samples. Before the spawn pass n_replicas = 1.
     """
     _check_layout(n_samples, n_replicas)
-    if per_replica.shape != (n_samples * n_replicas,):
+    if per_replica.dim() == 0 or per_replica.shape[0] != n_samples * n_replicas:
         raise ValueError(
-            f"per_replica must have shape [{n_samples * n_replicas}] (n_samples * n_replicas), "
+            f"per_replica must have shape [{n_samples * n_replicas}, ...] (n_samples * n_replicas), "
             f"got {tuple(per_replica.shape)}"
         )
-    return per_replica.reshape(n_samples, n_replicas).mean(dim=1)
+    return per_replica.reshape(n_samples, n_replicas, *per_replica.shape[1:]).mean(dim=1)
 
 
 def within_sample_pair_mean(overlap: Tensor, n_samples: int, n_replicas: int) -> tuple[Tensor, Tensor, Tensor]:

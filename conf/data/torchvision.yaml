@@ -1,0 +1,7 @@
+# Full MNIST from a standard torchvision root on disk (root/MNIST/raw/*-ubyte).
+source: torchvision
+root: ${oc.env:MNIST_ROOT,data}
+download: false    # true fetches MNIST into root (never done by the tests)
+n_train: 2000
+n_test: 400
+digits: [0, 1]

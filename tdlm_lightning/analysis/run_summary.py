@@ -1,0 +1,71 @@
+"""Per-run physics from a run's tidy table: E*, A*, tau_l^c, tau_l^C, q_l*, liquid/solid layers.
+
+Written next to the run's metrics.csv as `relaxation.csv` (quantity, layer, t_w, tau) and
+`layers.csv` (layer, q_star, q_star_sem, q_test_star, q_test_star_sem, phase), and summarised
+in run.json. It reads only the tidy table, so it works the same on a finished run directory.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pandas as pd
+
+from tdlm_lightning.analysis.phases import classify_layers, solid_depth
+from tdlm_lightning.analysis.relaxation import relaxation_times
+
+RELAXATION_FILE = "relaxation.csv"
+LAYERS_FILE = "layers.csv"
+
+
+def final_values(frame: pd.DataFrame, quantity: str, t_w: float | None = None) -> pd.DataFrame:
+    """Rows of `quantity` at its last measured time (for t_w, or for t_w = 0 quantities)."""
+    rows = frame[frame.quantity == quantity]
+    if t_w is not None:
+        rows = rows[rows.t_w == t_w]
+    if rows.empty:
+        return rows
+    return rows[rows.step == rows.step.max()].sort_values("layer")
+
+
+def layer_profile(frame: pd.DataFrame, t_w: float) -> pd.DataFrame:
+    """q_l* = q_l(t*, t_w) of the hidden layers with its phase, and the test-time overlaps."""
+    q = final_values(frame, "q", t_w)
+    q = q[q.layer > 0]
+    if q.empty:
+        return pd.DataFrame(columns=["layer", "q_star", "q_star_sem", "q_test_star", "q_test_star_sem", "phase"])
+    profile = classify_layers(dict(zip(q.layer.astype(int), q["mean"])))
+    profile["q_star_sem"] = q["sem"].to_numpy()
+    test = final_values(frame, "q_test", t_w).set_index("layer")
+    profile["q_test_star"] = profile.layer.map(test["mean"]) if not test.empty else np.nan
+    profile["q_test_star_sem"] = profile.layer.map(test["sem"]) if not test.empty else np.nan
+    return profile[["layer", "q_star", "q_star_sem", "q_test_star", "q_test_star_sem", "phase"]]
+
+
+def summarize_run(frame: pd.DataFrame, depth: int, spawn_t_w: float | None, run_dir: str | Path | None = None
+                  ) -> dict[str, Any]:
+    """E*, A* of both networks, relaxation times, q_l* and xi_s; writes the CSVs into run_dir."""
+    summary: dict[str, Any] = {}
+    for name in ("energy_ratio", "energy", "test_accuracy_sign", "test_accuracy_tanh",
+                 "train_accuracy_sign", "train_accuracy_tanh"):
+        last = final_values(frame, name)
+        last = last[last.layer == 0]
+        if not last.empty:
+            summary[f"{name}_final"] = float(last["mean"].iloc[0])
+            summary[f"{name}_final_sem"] = float(last["sem"].iloc[0])
+    taus = pd.concat([relaxation_times(frame, q) for q in ("c", "C") if (frame.quantity == q).any()]
+                     or [pd.DataFrame(columns=["quantity", "layer", "t_w", "tau"])], ignore_index=True)
+    profile = layer_profile(frame, spawn_t_w) if spawn_t_w is not None else pd.DataFrame()
+    if not profile.empty:
+        if len(profile) != depth - 1:
+            raise ValueError(f"q_l* covers layers {list(profile.layer)}, expected 1..{depth - 1}")
+        xi_s, xi_l = solid_depth(dict(zip(profile.layer, profile.q_star)))
+        summary.update(xi_s=xi_s, xi_l=xi_l, q_star=dict(zip(map(int, profile.layer), map(float, profile.q_star))))
+    if run_dir is not None:
+        taus.to_csv(Path(run_dir) / RELAXATION_FILE, index=False)
+        if not profile.empty:
+            profile.to_csv(Path(run_dir) / LAYERS_FILE, index=False)
+    summary["relaxation"] = taus.to_dict(orient="records")
+    return summary

@@ -1,0 +1,238 @@
+"""The thermal deep learning machine as a LightningModule.
+
+Free variables: the hidden spins S_l (one value per training image and neuron, l = 1..L-1) and
+the weights J_l (l = 1..L), all in (-1, 1), batched over a leading replica dimension (N_s
+independent samples before t_w, N_s * N_r replicas after it, replica-major by sample). The
+training images S_0 and labels S_L are fixed boundaries pulled from the datamodule.
+
+Each Lightning `training_step` integrates a chunk of MD steps up to the next step some observer
+asked to see (or t_max), so the MD step count is exact and Python runs only where something is
+observed. `trainer.global_step` counts these chunks; `md_step` counts MD steps and is the x-axis
+of every log.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import lightning as L
+import torch
+from torch import Tensor, nn
+
+from tdlm_lightning.feedforward import accuracy
+from tdlm_lightning.hamiltonian import FORCE_PATHS, TdlmState
+from tdlm_lightning.optim import LangevinOptimizer
+
+DTYPES = {"float32": torch.float32, "float64": torch.float64}
+# Replica dimension of each state tensor (S and J_mid are layer-major).
+REPLICA_DIM = {"S": 1, "J_in": 0, "J_mid": 1, "J_out": 0}
+WALLS = (-1.0, 1.0)
+
+
+def md_steps(t: float, dt: float, key: str = "t") -> int:
+    """The number of MD steps in MD time t; t must be a whole number of steps."""
+    steps = round(t / dt)
+    if steps < 0 or not math.isclose(steps * dt, t, rel_tol=1e-9, abs_tol=1e-12):
+        raise ValueError(f"{key}={t} is not a non-negative whole number of steps of dt={dt}")
+    return steps
+
+
+class ThermalMachine(L.LightningModule):
+    """A TDLM of depth L and width N on M training images, integrated by Langevin MD."""
+
+    def __init__(
+        self,
+        width: int,
+        depth: int,
+        n_train: int,
+        n_input: int = 784,
+        n_output: int = 2,
+        n_samples: int = 1,
+        dt: float = 1e-2,
+        temperature: float = 1e-5,
+        friction: float = 1e-3,
+        mass: float = 1.0,
+        scheme: str = "baoa",
+        init_velocity: str = "maxwell",
+        forces: str = "analytic",
+        t_max: float = 1.0,
+        dtype: str = "float32",
+        seed: int = 0,
+    ) -> None:
+        super().__init__()
+        if forces not in FORCE_PATHS:
+            raise ValueError(f"forces must be one of {sorted(FORCE_PATHS)}, got {forces!r}")
+        if dtype not in DTYPES:
+            raise ValueError(f"dtype must be one of {sorted(DTYPES)}, got {dtype!r}")
+        for key, value, low in (("width", width, 1), ("depth", depth, 2), ("n_train", n_train, 1),
+                                ("n_input", n_input, 1), ("n_output", n_output, 2), ("n_samples", n_samples, 1)):
+            if int(value) != value or value < low:
+                raise ValueError(f"{key} must be an integer >= {low}, got {value}")
+        self.save_hyperparameters()
+        self.automatic_optimization = False
+        self.total_steps = md_steps(t_max, dt, "t_max")
+        self.md_step = 0
+        self.n_samples = n_samples
+        self.n_replicas = 1
+        self._force_fn = FORCE_PATHS[forces]
+        self._cache: tuple[int, Tensor, TdlmState] | None = None
+
+        generator = torch.Generator().manual_seed(seed)
+        real = DTYPES[dtype]
+
+        def uniform(*shape: int) -> nn.Parameter:
+            return nn.Parameter(torch.rand(*shape, generator=generator, dtype=real) * 2 - 1)
+
+        R, M, N = n_samples, n_train, width
+        self.S = uniform(depth - 1, R, M, N)
+        self.J_in = uniform(R, N, n_input)
+        self.J_mid = uniform(depth - 2, R, N, N)
+        self.J_out = uniform(R, n_output, N)
+        self.register_buffer("initial_energy", torch.full((R, depth), math.nan, dtype=real))
+        for name in ("images", "labels", "test_images", "test_labels"):
+            self.register_buffer(name, None, persistent=False)
+
+    # ----------------------------------------------------------------- state and boundaries
+    @property
+    def state(self) -> TdlmState:
+        return TdlmState(self.S, self.J_in, self.J_mid, self.J_out)
+
+    @property
+    def n_total(self) -> int:
+        """Number of replicas currently integrated (N_s before t_w, N_s * N_r after)."""
+        return self.J_in.shape[0]
+
+    @property
+    def time(self) -> float:
+        """MD time t = md_step * dt."""
+        return self.md_step * self.hparams.dt
+
+    def spins(self, layer: int) -> Tensor:
+        """S_l, [R, M, N], for hidden layer l = 1..L-1."""
+        return self.S[layer - 1]
+
+    def weights(self, layer: int) -> Tensor:
+        """J_l, [R, N_l, N_{l-1}], for l = 1..L."""
+        if layer == 1:
+            return self.J_in
+        if layer == self.hparams.depth:
+            return self.J_out
+        return self.J_mid[layer - 2]
+
+    def set_boundaries(self, data: Any) -> None:
+        """Take the fixed boundaries S_0, S_L (and the test set) from a `BinaryMnist`."""
+        if data.train_images.shape != (self.hparams.n_train, self.hparams.n_input):
+            raise ValueError(
+                f"training images have shape {tuple(data.train_images.shape)} but the machine expects "
+                f"(n_train, n_input) = ({self.hparams.n_train}, {self.hparams.n_input})"
+            )
+        real, device = self.S.dtype, self.S.device
+        self.images = data.train_images.to(device, real)
+        self.labels = data.train_labels.to(device, real)
+        self.test_images = data.test_images.to(device, real)
+        self.test_labels = data.test_labels.to(device, real)
+        self._cache = None
+
+    def setup(self, stage: str) -> None:
+        if self.images is None and self.trainer.datamodule is not None:
+            self.trainer.datamodule.setup(stage)
+            self.set_boundaries(self.trainer.datamodule.data)
+
+    # ------------------------------------------------------------------------- the physics
+    def forces(self) -> tuple[Tensor, TdlmState]:
+        """Per-replica layer energies [R, L] and dH/dx at the current state (cached per step)."""
+        if self._cache is None or self._cache[0] != self.md_step:
+            energies, grads = self._force_fn(self.state, self.images, self.labels)
+            self._cache = (self.md_step, energies, grads)
+        return self._cache[1], self._cache[2]
+
+    def energies(self) -> Tensor:
+        """Per-replica layer energies [R, L] at the current step."""
+        return self.forces()[0]
+
+    def energy_ratio(self) -> Tensor:
+        """E_l(t) / E_l(0) per replica and layer [R, L]; E(0) is recorded at step 0."""
+        if torch.isnan(self.initial_energy).all() and self.md_step == 0:
+            self.initial_energy.copy_(self.energies())
+        return self.energies() / self.initial_energy
+
+    def invalidate_forces(self) -> None:
+        """Forget cached forces after the state was changed outside the integrator."""
+        self._cache = None
+
+    def accuracies(self, split: str = "test") -> dict[str, Tensor]:
+        """Per-replica accuracy [R] of the sign and tanh feed-forward networks on a split."""
+        images, labels = (self.test_images, self.test_labels) if split == "test" else (self.images, self.labels)
+        return {act: accuracy(self.state, images, labels, act) for act in ("sign", "tanh")}
+
+    def make_optimizer(self) -> LangevinOptimizer:
+        hp = self.hparams
+        return LangevinOptimizer(
+            self.parameters(), dt=hp.dt, temperature=hp.temperature, friction=hp.friction, mass=hp.mass,
+            bounds=WALLS, scheme=hp.scheme, init_velocity=hp.init_velocity,
+        )
+
+    def configure_optimizers(self) -> LangevinOptimizer:
+        return self.make_optimizer()
+
+    @torch.no_grad()
+    def integrate(self, n_steps: int, optimizer: torch.optim.Optimizer | None = None) -> None:
+        """Advance exactly n_steps MD steps (forces at the end are cached for observers).
+
+        Inside Lightning the last step of the chunk goes through the LightningOptimizer wrapper,
+        so `trainer.global_step` counts chunks; the others call the raw optimizer directly,
+        since the wrapper costs ~50 us per call.
+        """
+        wrapped = self.optimizers() if optimizer is None else None
+        raw = optimizer if optimizer is not None else wrapped.optimizer
+        params = (self.S, self.J_in, self.J_mid, self.J_out)
+        for k in range(n_steps):
+            for p, g in zip(params, self.forces()[1]):
+                p.grad = g
+            (wrapped if (wrapped is not None and k == n_steps - 1) else raw).step()
+            self.md_step += 1
+        if n_steps:
+            self.forces()
+
+    def next_event_step(self) -> int:
+        """The next MD step any observer (a callback with `next_md_step`) or t_max asks for."""
+        candidates = [self.total_steps]
+        for callback in self.trainer.callbacks if self._trainer is not None else []:
+            ask = getattr(callback, "next_md_step", None)
+            if ask is not None and (step := ask(self.md_step)) is not None:
+                candidates.append(step)
+        return max(self.md_step, min(candidates))
+
+    def training_step(self, batch: Any, batch_idx: int) -> None:
+        self.integrate(self.next_event_step() - self.md_step)
+        if self.md_step >= self.total_steps:
+            self.trainer.should_stop = True
+
+    # --------------------------------------------------------------------------- replicas
+    def spawn_replicas(self, n_replicas: int) -> None:
+        """Copy each of the N_s samples into n_replicas replicas with the same positions.
+
+        Parameters keep their identity (their .data grows along the replica dimension), so the
+        optimizer and its param_groups stay valid; the caller then draws fresh velocities.
+        """
+        if self.n_replicas != 1:
+            raise RuntimeError("replicas were already spawned")
+        for name, dim in REPLICA_DIM.items():
+            p = getattr(self, name)
+            p.data = p.data.repeat_interleave(n_replicas, dim=dim)
+            p.grad = None
+        self.initial_energy = self.initial_energy.repeat_interleave(n_replicas, dim=0)
+        self.n_replicas = n_replicas
+        self.invalidate_forces()
+
+    def on_save_checkpoint(self, checkpoint: dict[str, Any]) -> None:
+        checkpoint["tdlm"] = {"md_step": self.md_step, "n_replicas": self.n_replicas}
+
+    def on_load_checkpoint(self, checkpoint: dict[str, Any]) -> None:
+        meta = checkpoint["tdlm"]
+        self.md_step = meta["md_step"]
+        if meta["n_replicas"] != self.n_replicas:
+            # Grow to the checkpoint's replica layout before its tensors are copied in.
+            self.spawn_replicas(meta["n_replicas"])
+        self.invalidate_forces()

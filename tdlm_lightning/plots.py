@@ -1,0 +1,89 @@
+"""Matplotlib figures of a run's tidy table (shared by the end-of-run callback and the CLI).
+
+TensorBoard has no log-x axis, so the aging curves are drawn here against log t.
+"""
+
+from __future__ import annotations
+
+import math
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import pandas as pd  # noqa: E402
+
+INV_E = 1 / math.e
+
+
+def _rows(frame: pd.DataFrame, quantity: str, positive_t: bool = True) -> pd.DataFrame:
+    rows = frame[frame.quantity == quantity]
+    return rows[rows.t > 0] if positive_t else rows
+
+
+def plot_training(frame: pd.DataFrame) -> plt.Figure:
+    """E(t)/E(0) (total and per layer) and both test accuracies against MD time, log axes."""
+    fig, (ax_e, ax_a) = plt.subplots(1, 2, figsize=(10, 4))
+    for layer, rows in _rows(frame, "energy_ratio").groupby("layer"):
+        style = dict(color="k", lw=2, label="total") if layer == 0 else dict(lw=0.8, alpha=0.7, label=f"l={layer}")
+        ax_e.loglog(rows.t, rows["mean"], **style)
+    ax_e.set(xlabel="t (MD time)", ylabel="E(t)/E(0)", title="training energy")
+    ax_e.legend(fontsize=6, ncol=2)
+    for name, label in (("test_accuracy_sign", "sign network"), ("test_accuracy_tanh", "tanh network")):
+        rows = _rows(frame, name)
+        ax_a.errorbar(rows.t, rows["mean"], yerr=rows["sem"].fillna(0), label=label, lw=1)
+    ax_a.set_xscale("log")
+    ax_a.axhline(0.5, color="grey", lw=0.5, ls=":")
+    ax_a.set(xlabel="t (MD time)", ylabel="test accuracy A(t)", ylim=(0, 1.02), title="generalisation")
+    ax_a.legend()
+    fig.tight_layout()
+    return fig
+
+
+def plot_layer_curves(frame: pd.DataFrame, quantity: str, t_w: float) -> plt.Figure:
+    """One correlation (c, C, q, Q, q_test) against t for every layer at one t_w (Fig. 3a,c; S4)."""
+    rows = _rows(frame, quantity)
+    rows = rows[rows.t_w == t_w]
+    fig, ax = plt.subplots(figsize=(5.5, 4))
+    cmap = plt.get_cmap("viridis")
+    layers = sorted(l for l in rows.layer.unique() if l > 0)
+    for k, layer in enumerate(layers):
+        r = rows[rows.layer == layer]
+        ax.plot(r.t, r["mean"], color=cmap(k / max(1, len(layers) - 1)), lw=1, label=f"l={layer}")
+    glob = rows[rows.layer == 0]
+    ax.plot(glob.t, glob["mean"], color="k", lw=2, ls="--", label="global")
+    ax.axhline(INV_E, color="r", lw=0.6, ls=":", label="1/e")
+    ax.set_xscale("log")
+    ax.set(xlabel="t - t_w (MD time)", ylabel=f"{quantity}_l(t, t_w)", title=f"{quantity}, t_w = {t_w:g}")
+    ax.legend(fontsize=6, ncol=2)
+    fig.tight_layout()
+    return fig
+
+
+def plot_aging(frame: pd.DataFrame, quantity: str, layer: int = 0) -> plt.Figure:
+    """A correlation against t for every measured t_w (aging, Fig. 2g, S2)."""
+    rows = _rows(frame, quantity)
+    rows = rows[rows.layer == layer]
+    fig, ax = plt.subplots(figsize=(5.5, 4))
+    for t_w, r in rows.groupby("t_w"):
+        ax.errorbar(r.t, r["mean"], yerr=r["sem"].fillna(0), lw=1, label=f"t_w = {t_w:g}")
+    ax.set_xscale("log")
+    which = "global" if layer == 0 else f"layer {layer}"
+    ax.set(xlabel="t - t_w (MD time)", ylabel=f"{quantity}(t, t_w)", title=f"{quantity}, {which}")
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    return fig
+
+
+def plot_q_profile(layers: pd.DataFrame) -> plt.Figure:
+    """q_l* against l with the 1/e liquid/solid line, and the test-time overlaps (Fig. 3d)."""
+    fig, ax = plt.subplots(figsize=(5, 4))
+    ax.errorbar(layers.layer, layers.q_star, yerr=layers.q_star_sem.fillna(0), marker="o", label="q_l* (training)")
+    if "q_test_star" in layers and layers.q_test_star.notna().any():
+        ax.errorbar(layers.layer, layers.q_test_star, yerr=layers.q_test_star_sem.fillna(0), marker="s",
+                    label="test-time representations")
+    ax.axhline(INV_E, color="r", ls="--", lw=0.8, label="1/e")
+    ax.set(xlabel="layer l", ylabel="q_l*", title="liquid (< 1/e) and solid layers")
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    return fig

@@ -1,0 +1,123 @@
+"""Turn a composed config into a datamodule, a machine, callbacks and a Trainer, and run it."""
+
+from __future__ import annotations
+
+import json
+import logging
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import lightning as L
+from lightning.pytorch.loggers import TensorBoardLogger
+from omegaconf import DictConfig, OmegaConf
+
+from tdlm_lightning.atomic import atomic_write_text
+from tdlm_lightning.analysis.run_summary import summarize_run
+from tdlm_lightning.callbacks.correlations import CorrelationMonitor
+from tdlm_lightning.callbacks.figures import RunFigures
+from tdlm_lightning.callbacks.progress import MdProgressBar
+from tdlm_lightning.callbacks.recorder import RunRecorder
+from tdlm_lightning.callbacks.replicas import ReplicaSpawner
+from tdlm_lightning.callbacks.training_monitor import TrainingMonitor
+from tdlm_lightning.config import resolve_storage_ratio, validate
+from tdlm_lightning.data import TdlmDataModule
+from tdlm_lightning.machine import ThermalMachine
+
+log = logging.getLogger(__name__)
+RUN_INFO_FILE = "run.json"
+
+
+@dataclass
+class Run:
+    """Everything one training run is made of."""
+
+    cfg: DictConfig
+    run_dir: Path
+    datamodule: TdlmDataModule
+    machine: ThermalMachine
+    recorder: RunRecorder
+    trainer: L.Trainer
+
+
+def prepare_config(cfg: DictConfig) -> dict[str, Any]:
+    """Resolve alpha / ln_alpha, then validate every key; raises ConfigError naming the key."""
+    ratio = resolve_storage_ratio(cfg)
+    validate(cfg)
+    return ratio
+
+
+def observers(cfg: DictConfig, recorder: RunRecorder) -> list[L.Callback]:
+    """The measuring callbacks in the order they must run at a shared step.
+
+    The spawner runs before the correlation monitor, so that at t_w the snapshot and the t = 0
+    overlaps are taken of the freshly spawned replicas.
+    """
+    obs, rep = cfg.observe, cfg.replicas
+    callbacks: list[L.Callback] = [TrainingMonitor(recorder, obs.points_per_decade)]
+    if rep.n_replicas > 1:
+        callbacks.append(ReplicaSpawner(rep.n_replicas, rep.t_w))
+    if rep.t_w is not None or obs.t_w_auto:
+        callbacks.append(CorrelationMonitor(
+            recorder, obs.points_per_decade, spawn_t_w=rep.t_w, n_replicas=rep.n_replicas,
+            t_w_auto=list(obs.t_w_auto), overlap_times=None if obs.overlap_times is None else list(obs.overlap_times),
+            test_overlaps=obs.test_overlaps))
+    callbacks.append(RunFigures(recorder, spawn_t_w=rep.t_w if rep.n_replicas > 1 else None))
+    return callbacks
+
+
+def build_run(cfg: DictConfig, run_dir: str | Path) -> Run:
+    """Validate the config and build the run (no MD step is taken here)."""
+    ratio = prepare_config(cfg)
+    run_dir = Path(run_dir)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    L.seed_everything(cfg.seed, workers=True, verbose=False)
+    d, m, dyn, rep = cfg.data, cfg.machine, cfg.dynamics, cfg.replicas
+    datamodule = TdlmDataModule(source=d.source, n_train=d.n_train, n_test=d.n_test, digits=tuple(d.digits),
+                                seed=cfg.seed, root=d.root, download=d.download)
+    machine = ThermalMachine(
+        width=m.width, depth=m.depth, n_train=d.n_train, n_input=m.n_input, n_output=m.n_output,
+        n_samples=rep.n_samples, dt=dyn.dt, temperature=dyn.temperature, friction=dyn.friction, mass=dyn.mass,
+        scheme=dyn.scheme, init_velocity=dyn.init_velocity, forces=m.forces, t_max=cfg.t_max, dtype=m.dtype,
+        seed=cfg.seed,
+    )
+    recorder = RunRecorder(run_dir)
+    callbacks = observers(cfg, recorder)
+    if cfg.trainer.enable_progress_bar:
+        callbacks.append(MdProgressBar(recorder))
+    callbacks.append(recorder)  # after the observers: it flushes what they recorded
+    loggers = [TensorBoardLogger(save_dir=str(run_dir), name="tensorboard", version="")] if cfg.logger.tensorboard \
+        else []
+    trainer = L.Trainer(
+        accelerator=cfg.trainer.accelerator, devices=cfg.trainer.devices, logger=loggers or False,
+        callbacks=callbacks, max_epochs=1, max_steps=-1, limit_val_batches=0, num_sanity_val_steps=0,
+        enable_checkpointing=False, enable_progress_bar=cfg.trainer.enable_progress_bar,
+        enable_model_summary=False, deterministic=True, default_root_dir=str(run_dir),
+    )
+    info = {"config": OmegaConf.to_container(cfg, resolve=True), "storage_ratio": ratio,
+            "alpha": d.n_train / m.width, "n_steps": machine.total_steps}
+    atomic_write_text(run_dir / RUN_INFO_FILE, json.dumps(info, indent=2))
+    return Run(cfg, run_dir, datamodule, machine, recorder, trainer)
+
+
+def execute(run: Run) -> dict[str, Any]:
+    """Integrate to t_max; returns the final summary (also written to run.json)."""
+    started = time.perf_counter()
+    run.trainer.fit(run.machine, datamodule=run.datamodule)
+    seconds = time.perf_counter() - started
+    rep = run.cfg.replicas
+    summary = {
+        "md_steps": run.machine.md_step,
+        "time": run.machine.time,
+        "wall_seconds": seconds,
+        "steps_per_second": run.machine.md_step / seconds if seconds > 0 else float("nan"),
+        **summarize_run(run.recorder.table.frame(), run.cfg.machine.depth,
+                        rep.t_w if rep.n_replicas > 1 else None, run.run_dir),
+    }
+    info_path = run.run_dir / RUN_INFO_FILE
+    info = json.loads(info_path.read_text())
+    info["summary"] = summary
+    atomic_write_text(info_path, json.dumps(info, indent=2))
+    log.info("finished: %s", json.dumps(summary))
+    return summary

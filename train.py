@@ -1,0 +1,19 @@
+"""Train a thermal deep learning machine: `python train.py [-m] key=value ...` (see README)."""
+
+from __future__ import annotations
+
+import hydra
+from hydra.core.hydra_config import HydraConfig
+from omegaconf import DictConfig
+
+from tdlm_lightning.run import build_run, execute
+
+
+@hydra.main(config_path="conf", config_name="config", version_base="1.3")
+def main(cfg: DictConfig) -> dict:
+    run = build_run(cfg, HydraConfig.get().runtime.output_dir)
+    return execute(run)
+
+
+if __name__ == "__main__":
+    main()
