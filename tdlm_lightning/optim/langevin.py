@@ -1,0 +1,350 @@
+"""Underdamped Langevin dynamics as a ``torch.optim.Optimizer``, reusable on any model.
+
+Each parameter is a particle position x, ``p.grad`` is read as dE/dx (force F = -p.grad), and
+the optimizer owns the velocities and the random number generator, so a checkpoint of
+``state_dict()`` resumes the same trajectory bit for bit. See docs/integrator.md.
+"""
+
+from __future__ import annotations
+
+import math
+import numbers
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass
+from typing import Any
+
+import torch
+from torch import Tensor
+
+from tdlm_lightning.optim.walls import Workspace, reflect_, reflect_workspace
+
+__all__ = ["LangevinOptimizer"]
+
+SCHEMES = ("baoa", "paper")
+INIT_VELOCITIES = ("maxwell", "zero")
+
+
+@dataclass(frozen=True)
+class _Hyper:
+    """The validated hyperparameters of one param group, read at every step."""
+
+    dt: float
+    temperature: float
+    friction: float
+    mass: float
+    bounds: tuple[float, float] | None
+    scheme: str
+
+    def thermostat(self) -> tuple[float, float]:
+        """(damping, noise std) of the velocity update v <- damping*v + std*xi."""
+        kt, gamma, dt, m = self.temperature, self.friction, self.dt, self.mass
+        if self.scheme == "baoa":
+            # Exact Ornstein-Uhlenbeck step; expm1 keeps 1 - a^2 accurate for gamma*dt ~ 1e-5.
+            return math.exp(-gamma * dt), math.sqrt(-math.expm1(-2.0 * gamma * dt) * kt / m)
+        return 1.0 - gamma * dt / m, dt / m * math.sqrt(gamma * (2.0 - gamma) * kt)
+
+
+def _real(group: dict[str, Any], key: str) -> float:
+    value = group[key]
+    if isinstance(value, bool) or not isinstance(value, numbers.Real) or not math.isfinite(value):
+        raise ValueError(f"{key} must be a finite real number, got {value!r}")
+    return float(value)
+
+
+def _parse_group(group: dict[str, Any]) -> _Hyper:
+    """Validate one param group; every error names the offending key."""
+    dt = _real(group, "dt")
+    if dt <= 0:
+        raise ValueError(f"dt must be > 0, got {dt!r}")
+    temperature = _real(group, "temperature")
+    if temperature < 0:
+        raise ValueError(f"temperature must be >= 0, got {temperature!r}")
+    friction = _real(group, "friction")
+    if friction < 0:
+        raise ValueError(f"friction must be >= 0, got {friction!r}")
+    mass = _real(group, "mass")
+    if mass <= 0:
+        raise ValueError(f"mass must be > 0, got {mass!r}")
+    scheme = group["scheme"]
+    if scheme not in SCHEMES:
+        raise ValueError(f"scheme must be one of {SCHEMES}, got {scheme!r}")
+    if scheme == "paper":
+        if friction >= 2:
+            raise ValueError(f"friction must be < 2 for scheme 'paper' (noise ~ sqrt(2 - friction)), got {friction!r}")
+        if friction * dt / mass >= 2:
+            raise ValueError(f"friction*dt/mass must be < 2 for scheme 'paper', got {friction * dt / mass!r}")
+    bounds = group["bounds"]
+    if bounds is not None:
+        try:
+            low, high = (float(b) for b in bounds)
+        except (TypeError, ValueError):
+            raise ValueError(f"bounds must be None or a pair (low, high), got {bounds!r}") from None
+        if not (math.isfinite(low) and math.isfinite(high) and low < high):
+            raise ValueError(f"bounds must be finite with low < high, got {bounds!r}")
+        bounds = (low, high)
+    return _Hyper(dt, temperature, friction, mass, bounds, scheme)
+
+
+def _by_dtype(tensors: list[Tensor]) -> dict[torch.dtype, list[int]]:
+    """Indices of ``tensors`` grouped by dtype, in order of first appearance."""
+    groups: dict[torch.dtype, list[int]] = {}
+    for i, t in enumerate(tensors):
+        groups.setdefault(t.dtype, []).append(i)
+    return groups
+
+
+def _add_(xs: list[Tensor], ys: list[Tensor], alpha: float, foreach: bool) -> None:
+    """xs += alpha * ys, elementwise over the lists."""
+    if foreach:
+        torch._foreach_add_(xs, ys, alpha=alpha)
+    else:
+        for x, y in zip(xs, ys):
+            x.add_(y, alpha=alpha)
+
+
+def _mul_(xs: list[Tensor], c: float, foreach: bool) -> None:
+    """xs *= c, elementwise over the list."""
+    if foreach:
+        torch._foreach_mul_(xs, c)
+    else:
+        for x in xs:
+            x.mul_(c)
+
+
+class LangevinOptimizer(torch.optim.Optimizer):
+    r"""Underdamped Langevin dynamics with optional elastic walls (k_B = 1, force = -p.grad).
+
+    ``friction`` is a rate per unit time. Schemes, per step of length ``dt``:
+
+    * ``"baoa"`` (default, OpenMM's LangevinMiddle): v += dt F/m; x += dt/2 v; v = a v +
+      sqrt((1-a^2) kT/m) xi with a = exp(-friction dt); x += dt/2 v. The velocities sample
+      exactly kT (m<v^2> = kT); harmonic positions too, at any stable dt.
+    * ``"paper"`` (literal Appendix C): v += dt (F - friction v + sqrt(friction (2-friction) kT)
+      xi)/m; x += dt v. Its velocity damping per step is 1 - friction dt/m but its noise
+      variance is dt times smaller than the fluctuation-dissipation value, so a free particle
+      relaxes to m<v^2> = kT dt (2-friction) / (2 - friction dt/m), about kT*dt, and a harmonic
+      oscillator k x^2/2 to k<x^2> = kT dt (2-friction) / (2 - k dt^2 / (m (2 - friction dt/m))).
+
+    With ``bounds=(low, high)`` positions are reflected specularly into the open interval after
+    every drift (:func:`~tdlm_lightning.optim.walls.reflect_`). dt, temperature, friction, mass,
+    bounds and scheme live in each param group and are re-read (and re-validated) at every
+    step, so groups may differ and a scheduler may change them. Parameters whose ``grad`` is
+    None are skipped entirely (position and velocity frozen), as torch optimizers do.
+
+    Velocities are ``self.state[p]["velocity"]`` (Maxwell-Boltzmann at the group's kT, or zero,
+    drawn at construction). The noise comes from one ``torch.Generator`` on the parameters'
+    device, seeded from the global torch RNG unless given; its state is saved by
+    ``state_dict()``. Each step draws all its noise in one call per dtype into a preallocated
+    flat buffer. ``foreach=None`` uses the ``torch._foreach_*`` kernels on CUDA and a plain loop
+    elsewhere; both give the same numbers.
+    """
+
+    def __init__(
+        self,
+        params: Iterable[Tensor] | Iterable[dict[str, Any]],
+        dt: float,
+        temperature: float,
+        friction: float,
+        mass: float = 1.0,
+        bounds: tuple[float, float] | None = None,
+        scheme: str = "baoa",
+        init_velocity: str = "maxwell",
+        generator: torch.Generator | None = None,
+        foreach: bool | None = None,
+    ) -> None:
+        if init_velocity not in INIT_VELOCITIES:
+            raise ValueError(f"init_velocity must be one of {INIT_VELOCITIES}, got {init_velocity!r}")
+        if foreach is not None and not isinstance(foreach, bool):
+            raise ValueError(f"foreach must be None, True or False, got {foreach!r}")
+        if generator is not None and not isinstance(generator, torch.Generator):
+            raise ValueError(f"generator must be a torch.Generator or None, got {type(generator).__name__}")
+        defaults = dict(dt=dt, temperature=temperature, friction=friction, mass=mass, bounds=bounds, scheme=scheme)
+        self._generator: torch.Generator | None = None
+        self._device: torch.device | None = None
+        super().__init__(params, defaults)
+        if self._device is None:
+            raise ValueError("params: no parameters in any group")
+        if generator is None:
+            generator = torch.Generator(device=self._device)
+            generator.manual_seed(int(torch.randint(0, 2**62, ()).item()))
+        elif generator.device != self._device:
+            raise ValueError(f"generator is on {generator.device}, the params on {self._device}")
+        self._generator = generator
+        self._init_velocity = init_velocity
+        self._foreach = self._device.type == "cuda" if foreach is None else foreach
+        self._noise: dict[torch.dtype, tuple[tuple[torch.Size, ...], Tensor, list[Tensor]]] = {}
+        self._work: dict[Tensor, Workspace] = {}
+        for group in self.param_groups:
+            self._init_velocities(group)
+
+    @property
+    def generator(self) -> torch.Generator:
+        """The generator that draws all velocities and noise."""
+        assert self._generator is not None
+        return self._generator
+
+    def add_param_group(self, param_group: dict[str, Any]) -> None:
+        """Validate and add a group; after construction its velocities are drawn at once."""
+        hyper = _parse_group({**self.defaults, **param_group})
+        super().add_param_group(param_group)
+        group = self.param_groups[-1]
+        group["bounds"] = hyper.bounds
+        if self._device is None and group["params"]:
+            self._device = group["params"][0].device
+        bad = [p for p in group["params"] if not p.is_floating_point() or p.device != self._device]
+        if bad:
+            self.param_groups.pop()
+            raise ValueError(
+                f"params must be floating point and all on one device ({self._device}; one generator), "
+                f"got {bad[0].dtype} on {bad[0].device}"
+            )
+        if self._generator is not None:
+            self._init_velocities(group)
+
+    def _maxwell(self, p: Tensor, group: dict[str, Any]) -> Tensor:
+        hyper = _parse_group(group)
+        v = torch.randn(p.shape, generator=self.generator, dtype=p.dtype, device=p.device)
+        return v.mul_(math.sqrt(hyper.temperature / hyper.mass))
+
+    def _init_velocities(self, group: dict[str, Any]) -> None:
+        for p in group["params"]:
+            if "velocity" not in self.state[p]:
+                if self._init_velocity == "maxwell":
+                    self.state[p]["velocity"] = self._maxwell(p, group)
+                else:
+                    self.state[p]["velocity"] = torch.zeros(p.shape, dtype=p.dtype, device=p.device)
+
+    @torch.no_grad()
+    def resample_velocities(self) -> None:
+        """Draw fresh Maxwell-Boltzmann velocities with each parameter's CURRENT shape."""
+        self._work.clear()
+        for group in self.param_groups:
+            for p in group["params"]:
+                self.state[p]["velocity"] = self._maxwell(p, group)
+
+    def _velocity(self, p: Tensor) -> Tensor:
+        v = self.state[p]["velocity"]
+        if v.shape != p.shape:
+            raise RuntimeError(
+                f"velocity shape {tuple(v.shape)} != parameter shape {tuple(p.shape)}: "
+                "call resample_velocities() after reshaping parameters"
+            )
+        return v
+
+    def _workspace(self, p: Tensor) -> Workspace:
+        work = self._work.get(p)
+        if work is None or work[0].shape != p.shape or work[0].dtype != p.dtype:
+            work = self._work[p] = reflect_workspace(p)
+        return work
+
+    def _draw_noise(self, params: list[Tensor]) -> list[Tensor]:
+        """Standard normal noise shaped like ``params``: one draw per dtype into a cached buffer."""
+        out: list[Tensor] = list(params)  # placeholders, each replaced by its noise view
+        for dtype, idx in _by_dtype(params).items():
+            shapes = tuple(params[i].shape for i in idx)
+            cached = self._noise.get(dtype)
+            if cached is None or cached[0] != shapes:
+                sizes = [math.prod(s) for s in shapes]
+                if cached is None or cached[1].numel() != sum(sizes):
+                    buf = torch.empty(sum(sizes), dtype=dtype, device=self._device)
+                else:
+                    buf = cached[1]
+                cached = self._noise[dtype] = (shapes, buf, [c.view(s) for c, s in zip(buf.split(sizes), shapes)])
+            cached[1].normal_(generator=self.generator)
+            for i, view in zip(idx, cached[2]):
+                out[i] = view
+        return out
+
+    @torch.no_grad()
+    def step(self, closure: Callable[[], Any] | None = None) -> Any:
+        """Advance every parameter with a gradient by one Langevin step of length dt."""
+        loss = None
+        if closure is not None:
+            with torch.enable_grad():
+                loss = closure()
+        plans = []  # validate everything before the generator advances
+        for group in self.param_groups:
+            params = [p for p in group["params"] if p.grad is not None]
+            if params:
+                hyper = _parse_group(group)
+                plans.append((hyper, *hyper.thermostat(), params, [self._velocity(p) for p in params]))
+        # All the noise of this step in one draw (per dtype), consumed group by group in order.
+        noise = iter(self._draw_noise([p for _, _, std, params, _ in plans if std > 0 for p in params]))
+        for hyper, damping, std, params, velocities in plans:
+            group_noise = [next(noise) for _ in params] if std > 0 else None
+            for idx in _by_dtype(params).values():
+                self._update(
+                    hyper,
+                    damping,
+                    std,
+                    [params[i] for i in idx],
+                    [velocities[i] for i in idx],
+                    [params[i].grad for i in idx],
+                    None if group_noise is None else [group_noise[i] for i in idx],
+                )
+        return loss
+
+    def _update(
+        self,
+        hyper: _Hyper,
+        damping: float,
+        std: float,
+        xs: list[Tensor],
+        vs: list[Tensor],
+        grads: list[Tensor],
+        noise: list[Tensor] | None,
+    ) -> None:
+        """One step of ``hyper.scheme`` on tensors of one dtype."""
+        foreach = self._foreach
+        works = [self._workspace(x) for x in xs] if hyper.bounds is not None else []
+
+        def thermostat() -> None:
+            if damping != 1.0:
+                _mul_(vs, damping, foreach)
+            if noise is not None:
+                _add_(vs, noise, std, foreach)
+
+        def drift(h: float) -> None:
+            _add_(xs, vs, h, foreach)
+            if hyper.bounds is not None:
+                for x, v, work in zip(xs, vs, works):
+                    reflect_(x, v, *hyper.bounds, work=work)
+
+        if hyper.scheme == "baoa":
+            _add_(vs, grads, -hyper.dt / hyper.mass, foreach)
+            drift(hyper.dt / 2)
+            thermostat()
+            drift(hyper.dt / 2)
+        else:
+            thermostat()
+            _add_(vs, grads, -hyper.dt / hyper.mass, foreach)
+            drift(hyper.dt)
+
+    def kinetic_energy(self) -> Tensor:
+        """Sum of m v^2 / 2 over all parameters, a 0-dim tensor on their device (no host sync)."""
+        terms = [
+            0.5 * _parse_group(group).mass * self.state[p]["velocity"].square().sum()
+            for group in self.param_groups
+            for p in group["params"]
+        ]
+        return sum(terms[1:], terms[0])
+
+    def kinetic_temperature(self) -> Tensor:
+        """2 KE / (number of degrees of freedom), the instantaneous kinetic kT."""
+        dof = sum(self.state[p]["velocity"].numel() for group in self.param_groups for p in group["params"])
+        return 2.0 * self.kinetic_energy() / dof
+
+    def state_dict(self) -> dict[str, Any]:
+        """The torch optimizer state plus the generator state, for an exact resume."""
+        state = super().state_dict()
+        state["generator"] = self.generator.get_state()
+        return state
+
+    def load_state_dict(self, state_dict: dict[str, Any]) -> None:
+        """Restore velocities, groups and the generator, so the noise sequence continues."""
+        state_dict = dict(state_dict)
+        if "generator" not in state_dict:
+            raise ValueError("state_dict has no 'generator' entry: not saved by a LangevinOptimizer")
+        generator_state = state_dict.pop("generator")
+        super().load_state_dict(state_dict)
+        self.generator.set_state(generator_state)
