@@ -8,6 +8,8 @@ defaults:
   - observe: default
   - trainer: cpu
   - logger: tensorboard
+  - checkpoint: default
+  - guard: default
   - _self_
   - experiment: null
 

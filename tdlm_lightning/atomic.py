@@ -12,6 +12,8 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import IO
 
+from tdlm_lightning import faults
+
 
 def atomic_write(path: str | os.PathLike, write: Callable[[IO[bytes]], None]) -> None:
     """Call write(f) on a temporary binary file and atomically move it onto `path`."""
@@ -22,6 +24,9 @@ def atomic_write(path: str | os.PathLike, write: Callable[[IO[bytes]], None]) ->
         with os.fdopen(fd, "wb") as f:
             write(f)
             f.flush()
+            if faults.during_write(path.name):
+                f.truncate(f.tell() // 2)
+                faults.die()
             os.fsync(f.fileno())
         os.replace(tmp, path)
     except BaseException:

@@ -106,6 +106,17 @@ SCHEMA: dict[str, Key] = {
                                  allowed="each 0 <= t <= t_max - t_w, whole steps",
                                  check=lambda ts: all(isinstance(t, (int, float)) and t >= 0 for t in ts)),
     "observe.test_overlaps": Key("bool", "also measure overlaps of the sign test network's internal representations"),
+    "checkpoint.every_steps": Key("int", "save <run dir>/checkpoints/last.ckpt every this many MD steps (0: only "
+                                  "at the end and on a signal)", unit="MD steps", allowed=">= 0", check=_non_negative),
+    "checkpoint.on_signal": Key("bool", "on SIGTERM/SIGUSR1 save a checkpoint at the next MD step and stop"),
+    "guard.enabled": Key("bool", "stop on a non-finite state or an out-of-band kinetic temperature"),
+    "guard.kinetic_temperature_max": Key("null-or-float", "upper kinetic-temperature bound (null: 10 x "
+                                         "(2 (E(0)+K(0)) / n_dof + T))", unit="energy", allowed="> 0",
+                                         check=_positive),
+    "guard.kinetic_temperature_min": Key("float", "lower kinetic-temperature bound", unit="energy", allowed=">= 0",
+                                         check=_non_negative),
+    "guard.window": Key("float", "how long the kinetic temperature may stay out of band", unit="MD time",
+                        allowed=">= 0", check=_non_negative),
     "trainer.accelerator": Key("choice", "Lightning accelerator", choices=("cpu", "gpu", "cuda", "auto")),
     "trainer.devices": Key("int", "number of devices (the TDLM runs on one)", allowed="1", check=lambda x: x == 1),
     "trainer.enable_progress_bar": Key("bool", "show the MD-step progress bar"),
@@ -198,6 +209,9 @@ def _check_cross_fields(v: dict[str, Any]) -> None:
                 raise ConfigError("observe.overlap_times", f"entry {t} lies beyond t* = t_max - t_w = "
                                                            f"{v['t_max'] - t_w}")
             _whole_steps("observe.overlap_times", t, dt)
+    high = v["guard.kinetic_temperature_max"]
+    if high is not None and high <= v["guard.kinetic_temperature_min"]:
+        raise ConfigError("guard.kinetic_temperature_max", f"must be > guard.kinetic_temperature_min, got {high}")
     if v["data.source"] == "torchvision" and v["data.root"] is None:
         raise ConfigError("data.root", "must be set for data.source=torchvision")
     if v["alpha"] is not None and v["ln_alpha"] is not None:

@@ -20,6 +20,7 @@ import lightning as L
 import torch
 from torch import Tensor, nn
 
+from tdlm_lightning import faults
 from tdlm_lightning.feedforward import accuracy
 from tdlm_lightning.hamiltonian import FORCE_PATHS, TdlmState
 from tdlm_lightning.optim import LangevinOptimizer
@@ -75,6 +76,7 @@ class ThermalMachine(L.LightningModule):
         self.md_step = 0
         self.n_samples = n_samples
         self.n_replicas = 1
+        self.interrupt_requested = False  # set by a signal handler: stop at the next MD step
         self._force_fn = FORCE_PATHS[forces]
         self._cache: tuple[int, Tensor, TdlmState] | None = None
 
@@ -182,12 +184,17 @@ class ThermalMachine(L.LightningModule):
 
         Inside Lightning the last step of the chunk goes through the LightningOptimizer wrapper,
         so `trainer.global_step` counts chunks; the others call the raw optimizer directly,
-        since the wrapper costs ~50 us per call.
+        since the wrapper costs ~50 us per call. A signal (`interrupt_requested`) ends the chunk
+        early at a step boundary.
         """
         wrapped = self.optimizers() if optimizer is None else None
         raw = optimizer if optimizer is not None else wrapped.optimizer
         params = (self.S, self.J_in, self.J_mid, self.J_out)
         for k in range(n_steps):
+            if self.interrupt_requested:
+                break
+            if self.md_step == faults.KILL_AT_STEP:
+                faults.die()
             for p, g in zip(params, self.forces()[1]):
                 p.grad = g
             (wrapped if (wrapped is not None and k == n_steps - 1) else raw).step()
@@ -230,6 +237,12 @@ class ThermalMachine(L.LightningModule):
         checkpoint["tdlm"] = {"md_step": self.md_step, "n_replicas": self.n_replicas}
 
     def on_load_checkpoint(self, checkpoint: dict[str, Any]) -> None:
+        saved = checkpoint.get("hyper_parameters", {})
+        changed = sorted(k for k in self.hparams if k != "t_max" and saved.get(k) != self.hparams[k])
+        if changed:
+            detail = ", ".join(f"{k}: checkpoint {saved.get(k)!r} vs config {self.hparams[k]!r}" for k in changed)
+            raise ValueError(f"the checkpoint was made with other settings ({detail}); only t_max may change "
+                             "when resuming")
         meta = checkpoint["tdlm"]
         self.md_step = meta["md_step"]
         if meta["n_replicas"] != self.n_replicas:

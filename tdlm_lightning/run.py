@@ -15,13 +15,15 @@ from omegaconf import DictConfig, OmegaConf
 
 from tdlm_lightning.atomic import atomic_write_text
 from tdlm_lightning.analysis.run_summary import summarize_run
+from tdlm_lightning.callbacks.checkpointing import MdCheckpoint, RunInterrupted, last_checkpoint
 from tdlm_lightning.callbacks.correlations import CorrelationMonitor
 from tdlm_lightning.callbacks.figures import RunFigures
+from tdlm_lightning.callbacks.guard import DivergenceGuard
 from tdlm_lightning.callbacks.progress import MdProgressBar
 from tdlm_lightning.callbacks.recorder import RunRecorder
 from tdlm_lightning.callbacks.replicas import ReplicaSpawner
 from tdlm_lightning.callbacks.training_monitor import TrainingMonitor
-from tdlm_lightning.config import resolve_storage_ratio, validate
+from tdlm_lightning.config import ConfigError, resolve_storage_ratio, validate
 from tdlm_lightning.data import TdlmDataModule
 from tdlm_lightning.machine import ThermalMachine
 
@@ -38,7 +40,9 @@ class Run:
     datamodule: TdlmDataModule
     machine: ThermalMachine
     recorder: RunRecorder
+    checkpoint: MdCheckpoint
     trainer: L.Trainer
+    ckpt_path: Path | None
 
 
 def prepare_config(cfg: DictConfig) -> dict[str, Any]:
@@ -67,10 +71,27 @@ def observers(cfg: DictConfig, recorder: RunRecorder) -> list[L.Callback]:
     return callbacks
 
 
+def resolve_checkpoint(ckpt_path: str | None, run_dir: Path) -> Path | None:
+    """None (fresh run), 'last' (this run dir's last.ckpt if there is one) or an existing file."""
+    if ckpt_path is None:
+        return None
+    if ckpt_path == "last":
+        path = last_checkpoint(run_dir)
+        if not path.exists():
+            log.info("ckpt_path=last: no checkpoint at %s yet, starting from t = 0", path)
+            return None
+        return path
+    path = Path(ckpt_path)
+    if not path.is_file():
+        raise ConfigError("ckpt_path", f"no checkpoint file at {path}")
+    return path
+
+
 def build_run(cfg: DictConfig, run_dir: str | Path) -> Run:
     """Validate the config and build the run (no MD step is taken here)."""
     ratio = prepare_config(cfg)
     run_dir = Path(run_dir)
+    ckpt_path = resolve_checkpoint(cfg.ckpt_path, run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
     L.seed_everything(cfg.seed, workers=True, verbose=False)
     d, m, dyn, rep = cfg.data, cfg.machine, cfg.dynamics, cfg.replicas
@@ -87,6 +108,11 @@ def build_run(cfg: DictConfig, run_dir: str | Path) -> Run:
     if cfg.trainer.enable_progress_bar:
         callbacks.append(MdProgressBar(recorder))
     callbacks.append(recorder)  # after the observers: it flushes what they recorded
+    if cfg.guard.enabled:  # before the checkpoint: a bad state never overwrites the last good one
+        callbacks.append(DivergenceGuard(cfg.guard.kinetic_temperature_max, cfg.guard.kinetic_temperature_min,
+                                         cfg.guard.window))
+    checkpoint = MdCheckpoint(run_dir, cfg.checkpoint.every_steps, cfg.checkpoint.on_signal)
+    callbacks.append(checkpoint)  # last: files on disk are never behind the checkpoint
     loggers = [TensorBoardLogger(save_dir=str(run_dir), name="tensorboard", version="")] if cfg.logger.tensorboard \
         else []
     trainer = L.Trainer(
@@ -98,14 +124,20 @@ def build_run(cfg: DictConfig, run_dir: str | Path) -> Run:
     info = {"config": OmegaConf.to_container(cfg, resolve=True), "storage_ratio": ratio,
             "alpha": d.n_train / m.width, "n_steps": machine.total_steps}
     atomic_write_text(run_dir / RUN_INFO_FILE, json.dumps(info, indent=2))
-    return Run(cfg, run_dir, datamodule, machine, recorder, trainer)
+    return Run(cfg, run_dir, datamodule, machine, recorder, checkpoint, trainer, ckpt_path)
 
 
 def execute(run: Run) -> dict[str, Any]:
     """Integrate to t_max; returns the final summary (also written to run.json)."""
     started = time.perf_counter()
-    run.trainer.fit(run.machine, datamodule=run.datamodule)
+    if run.ckpt_path is not None:
+        log.info("resuming from %s", run.ckpt_path)
+    run.trainer.fit(run.machine, datamodule=run.datamodule, ckpt_path=run.ckpt_path)
     seconds = time.perf_counter() - started
+    if run.checkpoint.signal_received is not None:
+        raise RunInterrupted(f"signal {run.checkpoint.signal_received} at MD step {run.machine.md_step}: "
+                             f"checkpoint saved to {run.checkpoint.path}; resume with ckpt_path=last "
+                             f"and hydra.run.dir={run.run_dir}")
     rep = run.cfg.replicas
     summary = {
         "md_steps": run.machine.md_step,

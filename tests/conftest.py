@@ -7,6 +7,10 @@ import torch
 
 from tdlm_lightning.hamiltonian import TdlmState
 
+# The suite's tensors are small: one intra-op thread avoids oversubscribing the 2 CI cores
+# (with other processes busy, two threads made small-op tests up to 100x slower here).
+torch.set_num_threads(1)
+
 
 def random_state(depth: int, replicas: int, n_train: int, width: int, n_input: int, dtype=torch.float64,
                  seed: int = 0) -> tuple[TdlmState, torch.Tensor, torch.Tensor]:
@@ -26,3 +30,24 @@ def random_state(depth: int, replicas: int, n_train: int, width: int, n_input: i
 @pytest.fixture
 def make_state():
     return random_state
+
+
+CONF_DIR = str(__import__("pathlib").Path(__file__).resolve().parents[1] / "conf")
+
+TINY = ["data.n_train=20", "data.n_test=20", "machine.width=4", "machine.depth=4", "replicas.n_samples=2",
+        "t_max=1.0", "observe.points_per_decade=4", "trainer.enable_progress_bar=false", "logger.tensorboard=false"]
+
+
+def compose(overrides: list[str]):
+    """The project's Hydra config with overrides, as train.py would see it."""
+    from hydra import compose as hydra_compose
+    from hydra import initialize_config_dir
+
+    with initialize_config_dir(config_dir=CONF_DIR, version_base="1.3"):
+        return hydra_compose(config_name="config", overrides=overrides)
+
+
+@pytest.fixture
+def tiny_config():
+    """A composed config for a seconds-long run; extra overrides are appended."""
+    return lambda *extra: compose(TINY + list(extra))

@@ -65,7 +65,8 @@ class CorrelationMonitor(L.Callback):
         self.overlap_times = overlap_times
         self.test_overlaps = test_overlaps
         self.snapshots: dict[float, tuple[Tensor, ...]] = {}
-        self.matrices: dict[str, list[np.ndarray]] = {"t": [], "step": [], "q": [], "Q": [], "q_test": []}
+        # CPU tensors (not numpy arrays), so checkpoints load with torch.load(weights_only=True).
+        self.matrices: dict[str, list[Any]] = {"t": [], "step": [], "q": [], "Q": [], "q_test": []}
         self._last_measured = -1
 
     # ----------------------------------------------------------------------------- clocks
@@ -159,14 +160,15 @@ class CorrelationMonitor(L.Callback):
                 if t > 0:
                     self.recorder.log_scalar(f"aging_{tag}", mean, log_time_index(t))
             if keep:
-                self.matrices[quantity].append(matrices.cpu().numpy())
+                self.matrices[quantity].append(matrices.cpu())
         if keep:
             self.matrices["t"].append(t)
             self.matrices["step"].append(machine.md_step)
             self._write_overlaps(machine)
 
     def _write_overlaps(self, machine: L.LightningModule) -> None:
-        arrays = {k: np.asarray(v) for k, v in self.matrices.items() if len(v)}
+        arrays = {k: torch.stack(v).numpy() if isinstance(v[0], Tensor) else np.asarray(v)
+                  for k, v in self.matrices.items() if len(v)}
         arrays.update(sample_of_replica=sample_of_replica(machine.n_samples, machine.n_replicas).numpy(),
                       t_w=np.float64(self.spawn_t_w), n_samples=np.int64(machine.n_samples),
                       n_replicas=np.int64(machine.n_replicas))

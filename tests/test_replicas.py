@@ -1,0 +1,122 @@
+"""Replica spawning at t_w and the correlation functions measured from a real tiny run."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pandas as pd
+import pytest
+import torch
+
+from tdlm_lightning.callbacks.correlations import CorrelationMonitor
+from tdlm_lightning.callbacks.replicas import ReplicaSpawner
+from tdlm_lightning.observables import cross_sample_pairs, within_sample_pairs
+from tdlm_lightning.run import build_run, execute
+
+N_SAMPLES, N_REPLICAS = 3, 4
+
+
+@pytest.fixture(scope="module")
+def spawned_run(tmp_path_factory):
+    """N_s = 3 samples, N_r = 4 replicas spawned at t_w = 0.2, run to t_max = 3."""
+    from conftest import TINY, compose
+
+    cfg = compose(TINY + [f"replicas.n_samples={N_SAMPLES}", f"replicas.n_replicas={N_REPLICAS}", "replicas.t_w=0.2",
+                          "t_max=3.0", "observe.overlap_times=[0,2.8]", "dynamics.temperature=1e-3",
+                          "logger.tensorboard=true"])
+    run_dir = tmp_path_factory.mktemp("spawned")
+    run = build_run(cfg, run_dir)
+    optimizer_before = None
+
+    class Probe(ReplicaSpawner):
+        """Records the optimizer and parameters around the spawn."""
+
+        def _maybe_spawn(self, trainer, machine):
+            nonlocal optimizer_before
+            if machine.md_step == self.t_w_step and machine.n_replicas == 1:
+                optimizer_before = (trainer.optimizers[0], [id(p) for p in machine.parameters()])
+            super()._maybe_spawn(trainer, machine)
+
+    callbacks = run.trainer.callbacks
+    index = next(i for i, c in enumerate(callbacks) if isinstance(c, ReplicaSpawner))
+    callbacks[index] = Probe(N_REPLICAS, 0.2)
+    execute(run)
+    return run, run_dir, pd.read_csv(run_dir / "metrics.csv"), optimizer_before
+
+
+def rows(frame, quantity, t_w=0.2):
+    return frame[(frame.quantity == quantity) & (frame.t_w == t_w)]
+
+
+def test_spawn_keeps_optimizer_parameters_and_step_count(spawned_run):
+    run, _, _, before = spawned_run
+    optimizer, param_ids = before
+    assert run.trainer.optimizers[0] is optimizer
+    assert [id(p) for p in run.machine.parameters()] == param_ids
+    assert run.machine.n_total == N_SAMPLES * N_REPLICAS
+    assert run.machine.md_step == run.machine.total_steps == 300
+    for p in run.machine.parameters():
+        velocity = optimizer.state[p]["velocity"]
+        assert velocity.shape == p.shape
+
+
+def test_identical_replicas_at_spawn(spawned_run):
+    """At t = 0 every replica equals its sample: q_l = c_l(0, t_w) = <S_l^2>, Q_l = C_l(0, t_w)."""
+    run, _, frame, _ = spawned_run
+    monitor = next(c for c in run.trainer.callbacks if isinstance(c, CorrelationMonitor))
+    snapshot_S = monitor.snapshots[0.2][0]  # [L-1, R, M, N]
+    mean_square = snapshot_S.double().square().mean(dim=(2, 3)).mean(dim=1).numpy()
+    for spin, auto in (("q", "c"), ("Q", "C")):
+        q0 = rows(frame, spin).query("t == 0").sort_values("layer")
+        c0 = rows(frame, auto).query("t == 0").sort_values("layer")
+        # float32 state, sums accumulated in float64: agreement to float32 round-off.
+        np.testing.assert_allclose(q0["mean"].to_numpy(), c0["mean"].to_numpy(), rtol=1e-5)
+    q0 = rows(frame, "q").query("t == 0 and layer > 0").sort_values("layer")
+    np.testing.assert_allclose(q0["mean"].to_numpy(), mean_square, rtol=1e-5)
+
+
+def test_replicas_decorrelate_after_the_spawn(spawned_run):
+    _, _, frame, _ = spawned_run
+    for quantity in ("q", "Q"):
+        r = rows(frame, quantity)
+        start = r[r.t == 0].set_index("layer")["mean"]
+        end = r[r.step == r.step.max()].set_index("layer")["mean"]
+        assert (end < start).all(), quantity
+
+
+def test_cross_sample_overlaps_vanish_and_overlaps_file_layout(spawned_run):
+    run, run_dir, _, _ = spawned_run
+    data = np.load(run_dir / "overlaps.npz")
+    R = N_SAMPLES * N_REPLICAS
+    assert data["Q"].shape == (2, run.machine.hparams.depth, R, R)
+    assert data["q"].shape == data["q_test"].shape == (2, run.machine.hparams.depth - 1, R, R)
+    np.testing.assert_allclose(data["t"], [0.0, 2.8])
+    assert list(data["sample_of_replica"]) == [s for s in range(N_SAMPLES) for _ in range(N_REPLICAS)]
+    # J_1 of different samples started as independent U(-1,1) draws and moved little by t_w:
+    # Q^{ab} is a mean of D = N*N0 products with std 1/(3 sqrt(D)); allow 5 std.
+    D = run.machine.hparams.width * run.machine.hparams.n_input
+    Q1 = torch.from_numpy(data["Q"][0, 0])
+    cross = cross_sample_pairs(Q1, N_SAMPLES, N_REPLICAS)
+    assert cross.abs().max() < 5 / (3 * math.sqrt(D))
+    within = within_sample_pairs(Q1, N_SAMPLES, N_REPLICAS)
+    assert within.min() > 0.25  # identical replicas: <J^2> ~ 1/3
+
+
+def test_tidy_file_tensorboard_and_figures_agree(spawned_run):
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    _, run_dir, frame, _ = spawned_run
+    events = EventAccumulator(str(run_dir / "tensorboard"))
+    events.Reload()
+    logged = {e.step: e.value for e in events.Scalars("q/tw=0.2/l02")}
+    table = rows(frame, "q").query("layer == 2").set_index("step")["mean"]
+    assert set(logged) == set(table.index)
+    np.testing.assert_allclose([logged[s] for s in table.index], table.to_numpy(), rtol=1e-6)
+    for name in ("training", "c_layers_tw0.2", "q_layers_tw0.2", "q_star_profile"):
+        assert (run_dir / "figures" / f"{name}.png").stat().st_size > 1000
+    layers = pd.read_csv(run_dir / "layers.csv")
+    last = rows(frame, "q").query("layer > 0")
+    last = last[last.step == last.step.max()].sort_values("layer")
+    np.testing.assert_allclose(layers.q_star, last["mean"])
+    assert set(layers.phase) <= {"liquid", "solid"}

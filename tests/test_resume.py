@@ -1,0 +1,94 @@
+"""Kill a real run (SIGKILL, via TDLM_FAULT) and resume it: it must end bit for bit identical.
+
+Each run is a subprocess of `python train.py`, exactly as a user or SLURM would start it.
+"""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+import torch
+
+ROOT = Path(__file__).resolve().parents[1]
+# t_w = 0.5 is MD step 50 of 150; checkpoints every 13 steps, so kills fall between them.
+ARGS = ["data.n_train=20", "data.n_test=20", "machine.width=4", "machine.depth=4", "replicas.n_samples=2",
+        "replicas.n_replicas=2", "replicas.t_w=0.5", "observe.t_w_auto=[0.2]", "t_max=1.5",
+        "checkpoint.every_steps=13", "trainer.enable_progress_bar=false", "logger.tensorboard=false"]
+
+
+def train(run_dir: Path, *extra: str, fault: str | None = None) -> subprocess.CompletedProcess:
+    env = {**os.environ, "TDLM_FAULT": fault or ""}
+    return subprocess.run([sys.executable, str(ROOT / "train.py"), *ARGS, *extra, f"hydra.run.dir={run_dir}"],
+                          cwd=run_dir.parent, env=env, capture_output=True, text=True, timeout=300)
+
+
+def assert_same_run(a: Path, b: Path) -> None:
+    assert (a / "metrics.csv").read_bytes() == (b / "metrics.csv").read_bytes()
+    x, y = np.load(a / "overlaps.npz"), np.load(b / "overlaps.npz")
+    assert set(x) == set(y) and all(np.array_equal(x[k], y[k]) for k in x)
+    cx = torch.load(a / "checkpoints" / "last.ckpt", weights_only=False)
+    cy = torch.load(b / "checkpoints" / "last.ckpt", weights_only=False)
+    assert cx["tdlm"] == cy["tdlm"]
+    for key, value in cx["state_dict"].items():
+        assert torch.equal(value, cy["state_dict"][key]), key
+    for p, q in zip(cx["optimizer_states"][0]["state"].values(), cy["optimizer_states"][0]["state"].values()):
+        assert torch.equal(p["velocity"], q["velocity"])
+
+
+@pytest.fixture(scope="module", params=["float32", "float64"])
+def reference(request, tmp_path_factory):
+    dtype = request.param
+    run_dir = tmp_path_factory.mktemp(f"reference_{dtype}") / "run"
+    result = train(run_dir, f"machine.dtype={dtype}")
+    assert result.returncode == 0, result.stderr[-2000:]
+    return dtype, run_dir
+
+
+@pytest.mark.parametrize("kills", [[31], [97], [40, 112]], ids=["before_t_w", "after_t_w", "two_kills"])
+def test_killed_and_resumed_run_is_bit_identical(reference, tmp_path, kills):
+    dtype, ref = reference
+    if dtype == "float64" and kills != [97]:
+        pytest.skip("float64 is checked on the kill after t_w; the float32 cases cover the rest")
+    run_dir = tmp_path / "run"
+    for step in kills:
+        killed = train(run_dir, f"machine.dtype={dtype}", "ckpt_path=last", fault=f"step:{step}")
+        assert killed.returncode == -9, killed.stderr[-2000:]
+        saved = torch.load(run_dir / "checkpoints" / "last.ckpt", weights_only=False)["tdlm"]["md_step"]
+        assert saved == (step // 13) * 13  # the last periodic checkpoint before the kill
+    resumed = train(run_dir, f"machine.dtype={dtype}", "ckpt_path=last")
+    assert resumed.returncode == 0, resumed.stderr[-2000:]
+    assert_same_run(ref, run_dir)
+
+
+def test_kill_during_a_write_leaves_the_previous_version_and_resume_completes(reference, tmp_path):
+    dtype, ref = reference
+    if dtype == "float64":
+        pytest.skip("one dtype is enough for the file-level check")
+    run_dir = tmp_path / "run"
+    killed = train(run_dir, "ckpt_path=last", fault="write:metrics.csv:25")
+    assert killed.returncode == -9
+    frame = pd.read_csv(run_dir / "metrics.csv")  # the 24th complete version, readable
+    reference_rows = pd.read_csv(ref / "metrics.csv")
+    pd.testing.assert_frame_equal(frame, reference_rows.iloc[: len(frame)])
+    killed = train(run_dir, "ckpt_path=last", fault="write:last.ckpt:2")
+    assert killed.returncode == -9
+    assert torch.load(run_dir / "checkpoints" / "last.ckpt", weights_only=False)["tdlm"]["md_step"] > 0
+    resumed = train(run_dir, "ckpt_path=last")
+    assert resumed.returncode == 0, resumed.stderr[-2000:]
+    assert_same_run(ref, run_dir)
+
+
+def test_resume_with_changed_physics_is_refused(reference, tmp_path):
+    dtype, ref = reference
+    if dtype == "float64":
+        pytest.skip("dtype-independent")
+    result = train(tmp_path / "x", f"machine.dtype={dtype}", "machine.width=5",
+                   f"ckpt_path={ref / 'checkpoints' / 'last.ckpt'}", "data.n_train=20")
+    assert result.returncode != 0
+    assert "width: checkpoint 4 vs config 5" in result.stderr

@@ -1,0 +1,48 @@
+"""Real (tiny) training runs through the same builder train.py uses."""
+
+from __future__ import annotations
+
+import numpy as np
+import pandas as pd
+import pytest
+import torch
+
+from tdlm_lightning.run import build_run, execute
+from tdlm_lightning.schedule import log_spaced_steps
+
+
+def run_tiny(cfg, tmp_path, name="run"):
+    run = build_run(cfg, tmp_path / name)
+    summary = execute(run)
+    return run, summary, pd.read_csv(tmp_path / name / "metrics.csv")
+
+
+def test_md_step_count_is_exact_and_logged(tiny_config, tmp_path):
+    cfg = tiny_config("t_max=0.37", "dynamics.dt=0.01")
+    run, summary, frame = run_tiny(cfg, tmp_path)
+    assert run.machine.md_step == 37 == summary["md_steps"]
+    energy_steps = sorted(frame[(frame.quantity == "energy") & (frame.layer == 0)].step)
+    assert energy_steps == log_spaced_steps(37, 4)
+    times = frame[frame.quantity == "time"]
+    np.testing.assert_allclose(times["mean"], times.step * 0.01)
+    # trainer.global_step counts integration chunks: one per measurement interval.
+    assert run.trainer.global_step == len(energy_steps) - 1
+
+
+def test_same_seed_same_trajectory_different_seed_differs(tiny_config, tmp_path):
+    first, _, f1 = run_tiny(tiny_config("seed=3"), tmp_path, "a")
+    second, _, f2 = run_tiny(tiny_config("seed=3"), tmp_path, "b")
+    third, _, f3 = run_tiny(tiny_config("seed=4"), tmp_path, "c")
+    for p, q in zip(first.machine.state, second.machine.state):
+        assert torch.equal(p, q)
+    pd.testing.assert_frame_equal(f1, f2)
+    assert not torch.equal(first.machine.J_in, third.machine.J_in)
+
+
+def test_energy_falls_and_stays_finite(tiny_config, tmp_path):
+    _, summary, frame = run_tiny(tiny_config("t_max=5.0"), tmp_path)
+    ratio = frame[(frame.quantity == "energy_ratio") & (frame.layer == 0)].sort_values("step")["mean"].to_numpy()
+    assert ratio[0] == pytest.approx(1.0)
+    assert np.isfinite(ratio).all() and ratio[-1] < 0.9
+    for name in ("test_accuracy_sign", "test_accuracy_tanh", "train_accuracy_sign", "train_accuracy_tanh"):
+        assert 0.0 <= summary[f"{name}_final"] <= 1.0
