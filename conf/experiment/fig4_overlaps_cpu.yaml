@@ -1,0 +1,12 @@
+# @package _global_
+# CPU twin of fig4_overlaps: M = 200, ln alpha = 4.6 (N = 2), (N_s, N_r) = (4, 6), t_w = 10.
+defaults:
+  - cpu_base
+  - _self_
+
+ln_alpha: 4.6
+replicas:
+  n_samples: 4
+  n_replicas: 6
+  t_w: 10.0
+t_max: 130.0
