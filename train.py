@@ -2,11 +2,17 @@
 
 from __future__ import annotations
 
+import sys
+from pathlib import Path
+
 import hydra
 from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig
 
+from tdlm_lightning.config import ConfigError, check_override_keys
 from tdlm_lightning.run import build_run, execute
+
+CONF = Path(__file__).resolve().parent / "conf"
 
 
 @hydra.main(config_path="conf", config_name="config", version_base="1.3")
@@ -16,4 +22,8 @@ def main(cfg: DictConfig) -> dict:
 
 
 if __name__ == "__main__":
+    try:
+        check_override_keys(sys.argv[1:], {p.name for p in CONF.iterdir() if p.is_dir()} | {"experiment"})
+    except ConfigError as error:
+        sys.exit(f"error: {error}")
     main()

@@ -17,8 +17,14 @@ seed: 0            # fixes data split, initial state, velocities and noise
 alpha: null        # storage ratio M/N; derives N (fix=M) or M (fix=N)
 ln_alpha: null     # the same as ln(M/N), as Table S1 lists it; give alpha or ln_alpha, not both
 fix: M             # which of M (data.n_train) and N (machine.width) alpha keeps fixed
-t_max: 3500.0      # total MD time of the run (t_w + t* when replicas are spawned)
+t_max: 700.0      # total MD time of the run (t_w + t* when replicas are spawned)
 ckpt_path: null    # resume from this checkpoint ('last' = the run dir's last.ckpt)
+
+# The default run differs from the paper in size (M=200 from the embedded data, N_s=2) and in
+# friction (10x the paper's 1e-3), so that it relaxes within 7e4 MD steps on a laptop; the
+# `paper` preset restores every paper value. See README, "The default run".
+dynamics:
+  friction: 1.0e-2
 
 hydra:
   run:

@@ -168,9 +168,7 @@ def validate(cfg: DictConfig) -> None:
     values = {}
     for key, value in _leaves({k: v for k, v in cfg.items() if k != "hydra"}):
         if key not in SCHEMA:
-            near = difflib.get_close_matches(key, SCHEMA, n=1, cutoff=0.6)
-            hint = f"; did you mean '{near[0]}'?" if near else ""
-            raise ConfigError(key, f"unknown key{hint}")
+            raise unknown_key_error(key)
         values[key] = _check_type(key, SCHEMA[key], value)
     for key in SCHEMA:
         if key not in values:
@@ -250,6 +248,26 @@ def resolve_storage_ratio(cfg: DictConfig) -> dict[str, Any]:
     log.info("%s=%s with %s fixed: %s = %.4g rounded to %d (actual alpha = %.4g, ln alpha = %.4f)",
              given, value, cfg.fix, derived_key, exact, rounded, info["alpha"], info["ln_alpha"])
     return info
+
+
+def unknown_key_error(key: str) -> ConfigError:
+    near = difflib.get_close_matches(key, SCHEMA, n=1, cutoff=0.6)
+    return ConfigError(key, "unknown key" + (f"; did you mean '{near[0]}'?" if near else ""))
+
+
+def check_override_keys(overrides: list[str], groups: set[str]) -> None:
+    """Reject `key=value` command-line overrides of unknown keys before Hydra composes anything.
+
+    Hydra's own message for a typo says only that the key is not in the struct; this one names
+    the nearest valid key. Group selections (`data=torchvision`), `hydra.*` and `+`/`~` forms
+    are left to Hydra (and `+key` to `validate`).
+    """
+    for item in overrides:
+        if item.startswith(("-", "+", "~", "hydra")) or "=" not in item:
+            continue
+        key = item.split("=", 1)[0]
+        if key not in SCHEMA and key not in groups and key.split("/")[0] not in groups:
+            raise unknown_key_error(key)
 
 
 def schema_table() -> str:

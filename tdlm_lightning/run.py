@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import logging
+import os
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -45,10 +46,30 @@ class Run:
     ckpt_path: Path | None
 
 
+# Bytes per state element held at once: position, velocity, force, noise and force temporaries.
+BYTES_PER_ELEMENT_FACTOR = 8
+
+
+def check_memory(cfg: DictConfig) -> None:
+    """Refuse a state that cannot fit in RAM before allocating it (names the biggest key)."""
+    m, d = cfg.machine, cfg.data
+    replicas = cfg.replicas.n_samples * cfg.replicas.n_replicas
+    per_replica = (m.depth - 1) * d.n_train * m.width + m.width * m.n_input + (m.depth - 2) * m.width**2 \
+        + m.n_output * m.width
+    itemsize = 8 if m.dtype == "float64" else 4
+    needed = BYTES_PER_ELEMENT_FACTOR * itemsize * per_replica * replicas
+    available = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+    if needed > available:
+        key = "machine.width" if m.width >= d.n_train else "data.n_train"
+        raise ConfigError(key, f"N={m.width}, M={d.n_train}, L={m.depth} with {replicas} replicas needs about "
+                               f"{needed / 2**30:.1f} GiB, more than this machine's {available / 2**30:.1f} GiB")
+
+
 def prepare_config(cfg: DictConfig) -> dict[str, Any]:
     """Resolve alpha / ln_alpha, then validate every key; raises ConfigError naming the key."""
     ratio = resolve_storage_ratio(cfg)
     validate(cfg)
+    check_memory(cfg)
     return ratio
 
 

@@ -56,8 +56,8 @@ class DivergenceGuard(L.Callback):
         energies = machine.energies()
         bad = (~torch.isfinite(energies)).any(dim=0)
         if bad.any():
-            layer = int(bad.nonzero()[0]) + 1
-            raise DivergenceError(f"MD step {step}: energy E_{layer} is not finite (likely cause: non-finite "
+            layers = ", ".join(f"E_{int(l) + 1}" for l in bad.nonzero().flatten())
+            raise DivergenceError(f"MD step {step}: energies not finite in layers {layers} (likely cause: non-finite "
                                   "forces from a dt too large or a corrupted state)")
         for name, layers in names.items():
             tensor = getattr(machine, name).detach()
