@@ -33,15 +33,34 @@ class TdlmState(NamedTuple):
     J_out: Tensor
 
 
-def _norm_and_inverse(residual_sq_sum: Tensor) -> tuple[Tensor, Tensor]:
-    """E = sqrt(sum r^2) and 1/E, with 1/E := 0 where E == 0.
+class ForceBuffers:
+    """Preallocated gradients and per-layer temporaries for `analytic_forces` (no allocation per call).
 
-    A norm's gradient r/E has unit size however small r is, but is undefined at r = 0 exactly;
-    there the subgradient 0 is taken, so a satisfied layer exerts no force (and gives no NaN).
+    The gradients in `grads` are overwritten by every call that uses these buffers, so a caller
+    that keeps the forces of an earlier state must copy them.
     """
-    energy = residual_sq_sum.sqrt()
-    inverse = torch.where(energy > 0, energy.reciprocal(), torch.zeros_like(energy))
-    return energy, inverse
+
+    def __init__(self, state: TdlmState, images: Tensor, labels: Tensor) -> None:
+        S, J_in, J_mid, J_out = state
+        n_hidden, R, M, N = S.shape
+        like = dict(dtype=S.dtype, device=S.device)
+        self.key = self._key(state, images, labels)
+        self.grads = TdlmState(*(torch.empty_like(t, memory_format=torch.contiguous_format) for t in state))
+        self.th_in = torch.empty(M, R * N, **like)             # tanh fields of layer 1, [M, R, N] flat
+        self.th_mid = torch.empty(J_mid.shape[0] * R, M, N, **like)
+        self.th_out = torch.empty(R, M, labels.shape[1], **like)
+        self.r_out = torch.empty(R, M, labels.shape[1], **like)  # the last residual (S_L is not free)
+        self.norms = torch.empty(n_hidden + 1, R, **like)       # E_l, layer-major
+        self.inverse = torch.empty(n_hidden + 1, R, **like)
+        self.minus_one = torch.full((), -1.0, **like)
+
+    @staticmethod
+    def _key(state: TdlmState, images: Tensor, labels: Tensor) -> tuple:
+        return (*(t.shape for t in state), images.shape, labels.shape, state.S.dtype, state.S.device)
+
+    def fits(self, state: TdlmState, images: Tensor, labels: Tensor) -> bool:
+        """Whether these buffers have the shapes, dtype and device of this problem."""
+        return self.key == self._key(state, images, labels)
 
 
 def layer_energies(state: TdlmState, images: Tensor, labels: Tensor) -> Tensor:
@@ -49,59 +68,57 @@ def layer_energies(state: TdlmState, images: Tensor, labels: Tensor) -> Tensor:
     return analytic_forces(state, images, labels, need_forces=False)[0]
 
 
+@torch.no_grad()
 def analytic_forces(
-    state: TdlmState, images: Tensor, labels: Tensor, need_forces: bool = True
+    state: TdlmState, images: Tensor, labels: Tensor, need_forces: bool = True, *, out: ForceBuffers | None = None
 ) -> tuple[Tensor, TdlmState | None]:
     """Energies [R, L] and the gradients dH/dx of every state tensor, in closed form.
 
     For one layer, with h = S_{l-1} J_l^T, th = tanh(h), r = S_l - th and g = r / E_l:
-    dE_l/dS_l = g,  dE_l/dS_{l-1} = -(g (1 - th^2)) J_l,  dE_l/dJ_l = -(g (1 - th^2))^T S_{l-1}.
+    dE_l/dS_l = g,  dE_l/dS_{l-1} = d J_l,  dE_l/dJ_l = d^T S_{l-1}  with d = g (th^2 - 1).
+    At E_l = 0 exactly the subgradient g = 0 is taken (a satisfied layer exerts no force, no NaN).
+    With `out` every result except the (fresh) energies is written into its buffers; about 25
+    kernels per call, the first layer's product with the shared images one GEMM over replicas.
     """
+    if out is None or not out.fits(state, images, labels):
+        out = ForceBuffers(state, images, labels)
     S, J_in, J_mid, J_out = state
     n_hidden, R, M, N = S.shape
-    n_input = images.shape[1]
-
-    # Layer 1: one GEMM of the shared images against all replicas' J_1 -> fields [M, R, N].
-    th1 = torch.tanh(images @ J_in.reshape(R * N, n_input).T).view(M, R, N)
-    r1 = S[0].transpose(0, 1) - th1
-    E1, inv1 = _norm_and_inverse(r1.square().sum(dim=(0, 2)))
-
-    # Layers 2..L-1: one batched product over (layer, replica).
     n_mid = J_mid.shape[0]
+    grad_S, grad_J_in, grad_J_mid, grad_J_out = out.grads
+    # The residuals r_1..r_{L-1} are built in place in grad_S, which they become after scaling.
+    th_in = torch.tanh_(torch.mm(images, J_in.reshape(R * N, -1).T, out=out.th_in)).view(M, R, N)
+    torch.sub(S[0], th_in.transpose(0, 1), out=grad_S[0])
     x_mid = S[:-1].reshape(n_mid * R, M, N)
     j_mid = J_mid.reshape(n_mid * R, N, N)
-    th_mid = torch.tanh(torch.bmm(x_mid, j_mid.transpose(1, 2)))
-    r_mid = S[1:].reshape(n_mid * R, M, N) - th_mid
-    E_mid, inv_mid = _norm_and_inverse(r_mid.square().sum(dim=(1, 2)))
-
-    # Layer L: the last hidden layer against the fixed labels.
+    th_mid = torch.tanh_(torch.bmm(x_mid, j_mid.transpose(1, 2), out=out.th_mid))
+    g_mid = grad_S[1:].view(n_mid * R, M, N)
+    torch.sub(S[1:].reshape(n_mid * R, M, N), th_mid, out=g_mid)
     x_last = S[-1]
-    th_last = torch.tanh(torch.bmm(x_last, J_out.transpose(1, 2)))
-    r_last = labels.unsqueeze(0) - th_last
-    E_last, inv_last = _norm_and_inverse(r_last.square().sum(dim=(1, 2)))
+    th_out = torch.tanh_(torch.bmm(x_last, J_out.transpose(1, 2), out=out.th_out))
+    r_out = torch.sub(labels, th_out, out=out.r_out)
 
-    energies = torch.cat([E1.unsqueeze(1), E_mid.view(n_mid, R).T, E_last.unsqueeze(1)], dim=1)
+    torch.linalg.vector_norm(grad_S.view(n_hidden, R, M * N), dim=2, out=out.norms[:-1])
+    torch.linalg.vector_norm(r_out.view(R, -1), dim=1, out=out.norms[-1])
+    energies = out.norms.T.clone()
     if not need_forces:
         return energies, None
+    # 1/E, and 0 where E == 0 (1/0 = inf -> 0; a residual so small that 1/E overflows gets 0 too).
+    inverse = torch.reciprocal(out.norms, out=out.inverse).nan_to_num_(posinf=0.0)
+    grad_S.view(n_hidden, R, M * N).mul_(inverse[:-1].unsqueeze(2))
+    r_out.mul_(inverse[-1].view(R, 1, 1))
 
-    g1 = r1 * inv1.view(1, R, 1)
-    d1 = g1 * (1 - th1.square())
-    grad_J_in = -(d1.reshape(M, R * N).T @ images).view(R, N, n_input)
-
-    g_mid = r_mid * inv_mid.view(-1, 1, 1)
-    d_mid = g_mid * (1 - th_mid.square())
-    grad_J_mid = -torch.bmm(d_mid.transpose(1, 2), x_mid).view_as(J_mid)
-
-    g_last = r_last * inv_last.view(R, 1, 1)
-    d_last = g_last * (1 - th_last.square())
-    grad_J_out = -torch.bmm(d_last.transpose(1, 2), x_last)
-
-    grad_S = torch.empty_like(S)
-    grad_S[0] = g1.transpose(0, 1)
-    grad_S[1:] = g_mid.view(n_mid, R, M, N)
-    grad_S[:-1] -= torch.bmm(d_mid, j_mid).view(n_mid, R, M, N)
-    grad_S[-1] -= torch.bmm(d_last, J_out)
-    return energies, TdlmState(grad_S, grad_J_in, grad_J_mid, grad_J_out)
+    # d = g (th^2 - 1), written over th; every d is formed before grad_S gains its down-terms.
+    one = out.minus_one
+    d_in = torch.addcmul(one, th_in, th_in, out=th_in).mul_(grad_S[0].transpose(0, 1))
+    torch.mm(d_in.view(M, R * N).T, images, out=grad_J_in.view(R * N, -1))
+    d_mid = torch.addcmul(one, th_mid, th_mid, out=th_mid).mul_(g_mid)
+    torch.bmm(d_mid.transpose(1, 2), x_mid, out=grad_J_mid.view(n_mid * R, N, N))
+    d_out = torch.addcmul(one, th_out, th_out, out=th_out).mul_(r_out)
+    torch.bmm(d_out.transpose(1, 2), x_last, out=grad_J_out)
+    grad_S[:-1].view(n_mid * R, M, N).baddbmm_(d_mid, j_mid)
+    grad_S[-1].baddbmm_(d_out, J_out)
+    return energies, out.grads
 
 
 def reference_layer_energies(state: TdlmState, images: Tensor, labels: Tensor) -> Tensor:
@@ -118,9 +135,12 @@ def reference_layer_energies(state: TdlmState, images: Tensor, labels: Tensor) -
 
 
 def autograd_forces(
-    state: TdlmState, images: Tensor, labels: Tensor, need_forces: bool = True
+    state: TdlmState, images: Tensor, labels: Tensor, need_forces: bool = True, *, out: ForceBuffers | None = None
 ) -> tuple[Tensor, TdlmState | None]:
-    """Energies [R, L] and dH/dx through torch.autograd (the reference implementation)."""
+    """Energies [R, L] and dH/dx through torch.autograd (the reference implementation).
+
+    With `out` the gradients are copied into `out.grads`, as `analytic_forces` writes them.
+    """
     if not need_forces:
         with torch.no_grad():
             return reference_layer_energies(state, images, labels), None
@@ -128,8 +148,12 @@ def autograd_forces(
         leaves = TdlmState(*(t.detach().requires_grad_(True) for t in state))
         energies = reference_layer_energies(leaves, images, labels)
         grads = torch.autograd.grad(energies.sum(), leaves, allow_unused=True)
-    grads = tuple(torch.zeros_like(t) if g is None else g for t, g in zip(state, grads))
-    return energies.detach(), TdlmState(*grads)
+    grads = TdlmState(*(torch.zeros_like(t) if g is None else g for t, g in zip(state, grads)))
+    if out is not None and out.fits(state, images, labels):
+        for buffer, g in zip(out.grads, grads):
+            buffer.copy_(g)
+        grads = out.grads
+    return energies.detach(), grads
 
 
 FORCE_PATHS = {"analytic": analytic_forces, "autograd": autograd_forces}

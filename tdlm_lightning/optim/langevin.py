@@ -85,6 +85,19 @@ def _parse_group(group: dict[str, Any]) -> _Hyper:
     return _Hyper(dt, temperature, friction, mass, bounds, scheme)
 
 
+_HYPER_KEYS = ("dt", "temperature", "friction", "mass", "bounds", "scheme")
+
+
+def _group_key(group: dict[str, Any]) -> tuple | None:
+    """A hashable fingerprint of a group's hyperparameters (types included), or None."""
+    try:
+        key = tuple((type(v), tuple(v) if isinstance(v, list) else v) for v in (group[k] for k in _HYPER_KEYS))
+        hash(key)
+    except TypeError:
+        return None
+    return key
+
+
 def _by_dtype(tensors: list[Tensor]) -> dict[torch.dtype, list[int]]:
     """Indices of ``tensors`` grouped by dtype, in order of first appearance."""
     groups: dict[torch.dtype, list[int]] = {}
@@ -174,6 +187,10 @@ class LangevinOptimizer(torch.optim.Optimizer):
         self._foreach = self._device.type == "cuda" if foreach is None else foreach
         self._noise: dict[torch.dtype, tuple[tuple[torch.Size, ...], Tensor, list[Tensor]]] = {}
         self._work: dict[Tensor, Workspace] = {}
+        self._parsed: dict[tuple, tuple[_Hyper, float, float]] = {}
+        # On CPU a min/max pass (and its free host sync) lets the reflection be skipped when no
+        # coordinate left the box; on an accelerator the branch-free fold runs unconditionally.
+        self._check_box = self._device.type == "cpu"
         for group in self.param_groups:
             self._init_velocities(group)
 
@@ -231,6 +248,17 @@ class LangevinOptimizer(torch.optim.Optimizer):
             )
         return v
 
+    def _plan(self, group: dict[str, Any]) -> tuple[_Hyper, float, float]:
+        """(hyper, damping, noise std) of a group, validated once per distinct set of values."""
+        key = _group_key(group)
+        plan = self._parsed.get(key) if key is not None else None
+        if plan is None:
+            hyper = _parse_group(group)
+            plan = (hyper, *hyper.thermostat())
+            if key is not None:
+                self._parsed[key] = plan
+        return plan
+
     def _workspace(self, p: Tensor) -> Workspace:
         work = self._work.get(p)
         if work is None or work[0].shape != p.shape or work[0].dtype != p.dtype:
@@ -266,8 +294,7 @@ class LangevinOptimizer(torch.optim.Optimizer):
         for group in self.param_groups:
             params = [p for p in group["params"] if p.grad is not None]
             if params:
-                hyper = _parse_group(group)
-                plans.append((hyper, *hyper.thermostat(), params, [self._velocity(p) for p in params]))
+                plans.append((*self._plan(group), params, [self._velocity(p) for p in params]))
         # All the noise of this step in one draw (per dtype), consumed group by group in order.
         noise = iter(self._draw_noise([p for _, _, std, params, _ in plans if std > 0 for p in params]))
         for hyper, damping, std, params, velocities in plans:
@@ -307,8 +334,13 @@ class LangevinOptimizer(torch.optim.Optimizer):
         def drift(h: float) -> None:
             _add_(xs, vs, h, foreach)
             if hyper.bounds is not None:
+                low, high = hyper.bounds
                 for x, v, work in zip(xs, vs, works):
-                    reflect_(x, v, *hyper.bounds, work=work)
+                    if self._check_box:
+                        x_min, x_max = torch.aminmax(x)
+                        if low < x_min.item() and x_max.item() < high:
+                            continue  # reflect_ would leave every (interior) element unchanged
+                    reflect_(x, v, low, high, work=work)
 
         if hyper.scheme == "baoa":
             _add_(vs, grads, -hyper.dt / hyper.mass, foreach)
