@@ -92,3 +92,29 @@ def test_resume_with_changed_physics_is_refused(reference, tmp_path):
                    f"ckpt_path={ref / 'checkpoints' / 'last.ckpt'}", "data.n_train=20")
     assert result.returncode != 0
     assert "width: checkpoint 4 vs config 5" in result.stderr
+
+
+def test_sigterm_saves_a_checkpoint_stops_and_resumes(tmp_path):
+    """SLURM pre-emption: SIGTERM -> checkpoint at the next MD step, non-zero exit, resumable."""
+    import signal
+    import time
+
+    run_dir = tmp_path / "run"
+    long = ["t_max=20", "checkpoint.every_steps=300"]
+    process = subprocess.Popen([sys.executable, str(ROOT / "train.py"), *ARGS, *long, f"hydra.run.dir={run_dir}"],
+                               cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    checkpoint = run_dir / "checkpoints" / "last.ckpt"
+    deadline = time.time() + 120
+    while not checkpoint.exists() and time.time() < deadline and process.poll() is None:
+        time.sleep(0.05)
+    process.send_signal(signal.SIGTERM)
+    _, stderr = process.communicate(timeout=120)
+    assert process.returncode != 0
+    assert "RunInterrupted" in stderr and "ckpt_path=last" in stderr
+    saved = torch.load(checkpoint, weights_only=False)["tdlm"]["md_step"]
+    assert 300 <= saved < 2000
+    resumed = train(run_dir, *long, "ckpt_path=last")
+    assert resumed.returncode == 0, resumed.stderr[-2000:]
+    assert torch.load(checkpoint, weights_only=False)["tdlm"]["md_step"] == 2000
+    steps = pd.read_csv(run_dir / "metrics.csv").query("quantity == 'energy' and layer == 0").step
+    assert steps.is_unique and steps.max() == 2000
