@@ -160,31 +160,3 @@ def global_average(per_layer: Tensor | Sequence[Tensor]) -> Tensor:
     if stacked.dim() == 0 or stacked.shape[-1] == 0:
         raise ValueError(f"per_layer must have a non-empty layer dimension, got shape {tuple(stacked.shape)}")
     return stacked.mean(dim=-1)
-
-
-def sign_internal_representations(images: Tensor, J: Sequence[Tensor]) -> list[Tensor]:
-    """Hidden spins S_1..S_{L-1} of the sign test network of Appendix D, each [R, M_test, N_l].
-
-    S_0 = images [M_test, N_0] (shared by all replicas), S_l = sgn(J_l S_{l-1} / sqrt(N_{l-1}))
-    with sgn(0) := +1, so every entry is exactly +1 or -1. J is the full list J_1..J_L of
-    [R, N_l, N_{l-1}] weights; J_L (the output layer) is only shape-checked. The positive
-    factor 1/sqrt(N_{l-1}) cannot change a sign and is not applied.
-    """
-    if len(J) == 0:
-        raise ValueError("J must hold the weights J_1..J_L, got an empty sequence")
-    if images.dim() != 2:
-        raise ValueError(f"images must be [M_test, N_0], got shape {tuple(images.shape)}")
-    fan_in = images.shape[1]
-    for l, weights in enumerate(J, start=1):
-        if weights.dim() != 3 or weights.shape[0] != J[0].shape[0] or weights.shape[2] != fan_in:
-            raise ValueError(
-                f"J[{l - 1}] (J_{l}) must be [R={J[0].shape[0]}, N_{l}, N_{l - 1}={fan_in}], got {tuple(weights.shape)}"
-            )
-        fan_in = weights.shape[1]
-    spins = images.to(device=J[0].device, dtype=J[0].dtype)
-    hidden = []
-    for weights in J[:-1]:
-        field = spins @ weights.transpose(1, 2)
-        spins = torch.where(field >= 0, 1.0, -1.0).to(field.dtype)
-        hidden.append(spins)
-    return hidden

@@ -9,6 +9,8 @@ import pytest
 import torch
 
 from tdlm_lightning import observables as obs
+from tdlm_lightning.feedforward import accuracy, forward
+from tdlm_lightning.hamiltonian import TdlmState
 
 N_S, N_R, M, N = 3, 4, 5, 6
 R = N_S * N_R
@@ -186,13 +188,14 @@ def _loop_sign_network(images: np.ndarray, J: list[np.ndarray]) -> list[np.ndarr
 
 
 @pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
-def test_sign_internal_representations_match_loop(dtype):
+def test_sign_network_representations_match_loop(dtype):
     n0, m_test, n_rep = 7, 5, 3
     images = torch.where(_uniform(m_test, n0, seed=11) >= 0, 1.0, -1.0).to(torch.float64)
     J = [_uniform(n_rep, N, n0, dtype=dtype, seed=12), _uniform(n_rep, N, N, dtype=dtype, seed=13),
          _uniform(n_rep, 2, N, dtype=dtype, seed=14)]
     J[0][0, 0] = 0.0  # a zero local field: sgn(0) must give +1
-    reps = obs.sign_internal_representations(images, J)
+    state = TdlmState(torch.zeros(2, n_rep, 1, N, dtype=dtype), J[0], J[1].unsqueeze(0), J[2])
+    reps, field = forward(state, images.to(dtype), "sign")
     expected = _loop_sign_network(images.numpy(), [w.double().numpy() for w in J])
     assert len(reps) == 2
     assert reps[0][0, :, 0].eq(1).all()
@@ -200,6 +203,19 @@ def test_sign_internal_representations_match_loop(dtype):
         assert got.dtype == dtype and got.shape == want.shape
         assert set(got.unique().tolist()) <= {-1.0, 1.0}
         np.testing.assert_array_equal(got.double().numpy(), want)
+    # The prediction uses the output field of the last hidden representation.
+    torch.testing.assert_close(field, reps[-1] @ J[2].transpose(1, 2))
+
+
+def test_accuracy_counts_argmax_of_the_output_field():
+    images = torch.where(_uniform(6, 7, seed=21) >= 0, 1.0, -1.0).double()
+    labels = torch.tensor([[1.0, -1.0], [-1.0, 1.0]] * 3, dtype=torch.float64)
+    state = TdlmState(torch.zeros(1, 2, 6, 3), _uniform(2, 3, 7, seed=22), torch.zeros(0, 2, 3, 3, dtype=torch.float64),
+                      _uniform(2, 2, 3, seed=23))
+    for activation in ("sign", "tanh"):
+        _, field = forward(state, images, activation)
+        expected = (field.argmax(-1) == labels.argmax(-1)).float().mean(-1)
+        torch.testing.assert_close(accuracy(state, images, labels, activation), expected)
 
 
 def test_bad_input_raises_naming_argument():
@@ -218,8 +234,6 @@ def test_bad_input_raises_naming_argument():
         obs.sample_means(torch.zeros(R + 1), N_S, N_R)
     with pytest.raises(ValueError, match="per_layer"):
         obs.global_average(torch.zeros(R, 0))
-    with pytest.raises(ValueError, match=r"J\[1\]"):
-        obs.sign_internal_representations(torch.ones(2, 7), [torch.ones(1, 4, 7), torch.ones(1, 2, 5)])
 
 
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")

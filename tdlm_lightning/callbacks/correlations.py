@@ -28,6 +28,7 @@ import torch
 from torch import Tensor
 
 from tdlm_lightning.atomic import atomic_write
+from tdlm_lightning.callbacks.clocked import ClockedObserver
 from tdlm_lightning.callbacks.recorder import RunRecorder
 from tdlm_lightning.feedforward import forward
 from tdlm_lightning.machine import md_steps
@@ -51,12 +52,13 @@ def _weight_layers(state: tuple[Tensor, ...]) -> list[Tensor]:
     return [state[1], *state[2].unbind(0), state[3]]
 
 
-class CorrelationMonitor(L.Callback):
+class CorrelationMonitor(ClockedObserver):
     """Snapshots at each t_w; c, C after every t_w; q, Q, q_test and overlap matrices after the spawn."""
 
     def __init__(self, recorder: RunRecorder, points_per_decade: float, spawn_t_w: float | None = None,
                  n_replicas: int = 1, t_w_auto: list[float] | tuple[float, ...] = (),
                  overlap_times: list[float] | tuple[float, ...] | None = None, test_overlaps: bool = True) -> None:
+        super().__init__()
         self.recorder = recorder
         self.points_per_decade = points_per_decade
         self.spawn_t_w = spawn_t_w
@@ -67,7 +69,6 @@ class CorrelationMonitor(L.Callback):
         self.snapshots: dict[float, tuple[Tensor, ...]] = {}
         # CPU tensors (not numpy arrays), so checkpoints load with torch.load(weights_only=True).
         self.matrices: dict[str, list[Any]] = {"t": [], "step": [], "q": [], "Q": [], "q_test": []}
-        self._last_measured = -1
 
     # ----------------------------------------------------------------------------- clocks
     def setup(self, trainer: L.Trainer, pl_module: L.LightningModule, stage: str) -> None:
@@ -93,22 +94,7 @@ class CorrelationMonitor(L.Callback):
     def replica_pairs(self) -> bool:
         return self.spawn_t_w is not None and self.n_replicas >= 2
 
-    def next_md_step(self, step: int) -> int | None:
-        return self.clock.next_after(step)
-
     # ----------------------------------------------------------------------- measurements
-    def on_train_start(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
-        self._maybe_measure(trainer, pl_module)
-
-    def on_train_batch_end(self, trainer: L.Trainer, pl_module: L.LightningModule, *args: Any) -> None:
-        self._maybe_measure(trainer, pl_module)
-
-    def _maybe_measure(self, trainer: L.Trainer, machine: L.LightningModule) -> None:
-        step = machine.md_step
-        if step in self.clock and step != self._last_measured:
-            self.measure(trainer, machine)
-            self._last_measured = step
-
     @torch.no_grad()
     def measure(self, trainer: L.Trainer, machine: L.LightningModule) -> None:
         step = machine.md_step
@@ -178,9 +164,9 @@ class CorrelationMonitor(L.Callback):
 
     # --------------------------------------------------------------------- checkpointing
     def state_dict(self) -> dict[str, Any]:
-        return {"snapshots": self.snapshots, "matrices": self.matrices, "last_measured": self._last_measured}
+        return {**super().state_dict(), "snapshots": self.snapshots, "matrices": self.matrices}
 
     def load_state_dict(self, state_dict: dict[str, Any]) -> None:
+        super().load_state_dict(state_dict)
         self.snapshots = dict(state_dict["snapshots"])
         self.matrices = {k: list(v) for k, v in state_dict["matrices"].items()}
-        self._last_measured = state_dict["last_measured"]

@@ -2,16 +2,15 @@
 
 from __future__ import annotations
 
-from typing import Any
-
 import lightning as L
 import torch
 
+from tdlm_lightning.callbacks.clocked import ClockedObserver
 from tdlm_lightning.callbacks.recorder import RunRecorder
 from tdlm_lightning.schedule import EventClock, log_spaced_steps
 
 
-class TrainingMonitor(L.Callback):
+class TrainingMonitor(ClockedObserver):
     """Measures E_l(t), E_l(t)/E_l(0) (per layer and total), T_kin and A(t) of both test networks.
 
     Measurement steps: 0, then `points_per_decade` log-spaced steps per decade, and the final
@@ -21,28 +20,12 @@ class TrainingMonitor(L.Callback):
     def __init__(self, recorder: RunRecorder, points_per_decade: float = 10) -> None:
         if points_per_decade < 1:
             raise ValueError(f"observe.points_per_decade must be >= 1, got {points_per_decade}")
+        super().__init__()
         self.recorder = recorder
         self.points_per_decade = points_per_decade
-        self.clock: EventClock | None = None
-        self._last_measured = -1
 
     def setup(self, trainer: L.Trainer, pl_module: L.LightningModule, stage: str) -> None:
         self.clock = EventClock(log_spaced_steps(pl_module.total_steps, self.points_per_decade))
-
-    def next_md_step(self, step: int) -> int | None:
-        return self.clock.next_after(step)
-
-    def on_train_start(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
-        self._maybe_measure(trainer, pl_module)
-
-    def on_train_batch_end(self, trainer: L.Trainer, pl_module: L.LightningModule, *args: Any) -> None:
-        self._maybe_measure(trainer, pl_module)
-
-    def _maybe_measure(self, trainer: L.Trainer, machine: L.LightningModule) -> None:
-        step = machine.md_step
-        if step in self.clock and step != self._last_measured:
-            self.measure(trainer, machine)
-            self._last_measured = step
 
     @torch.no_grad()
     def measure(self, trainer: L.Trainer, machine: L.LightningModule) -> None:
@@ -69,9 +52,3 @@ class TrainingMonitor(L.Callback):
             for activation, acc in machine.accuracies(split).items():
                 name = f"{split}_accuracy_{activation}"
                 rec.record_replicas(machine, name, acc.unsqueeze(1), [0], {0: f"accuracy/{split}_{activation}"})
-
-    def state_dict(self) -> dict:
-        return {"last_measured": self._last_measured}
-
-    def load_state_dict(self, state_dict: dict) -> None:
-        self._last_measured = state_dict["last_measured"]
