@@ -143,11 +143,24 @@ class ThermalMachine(L.LightningModule):
 
     # ------------------------------------------------------------------------- the physics
     def forces(self) -> tuple[Tensor, TdlmState]:
-        """Per-replica layer energies [R, L] and dH/dx at the current state (cached per step)."""
+        """Per-replica layer energies [R, L] and dH/dx at the current state (cached per step).
+
+        The gradients live in preallocated buffers that the next step's forces overwrite.
+        """
         if self._cache is None or self._cache[0] != self.md_step:
-            energies, grads = self._force_fn(self.state, self.images, self.labels)
+            state = self.state
+            energies, grads = self._force_fn(state, self.images, self.labels, out=self._force_workspace(state))
             self._cache = (self.md_step, energies, grads)
         return self._cache[1], self._cache[2]
+
+    def _force_workspace(self, state: TdlmState) -> Any:
+        """The preallocated force buffers, made anew when the shapes change (a replica spawn)."""
+        from tdlm_lightning.hamiltonian import ForceBuffers
+
+        buffers = getattr(self, "_force_buffers", None)
+        if buffers is None or not buffers.fits(state, self.images, self.labels):
+            buffers = self._force_buffers = ForceBuffers(state, self.images, self.labels)
+        return buffers
 
     def energies(self) -> Tensor:
         """Per-replica layer energies [R, L] at the current step."""

@@ -1,0 +1,89 @@
+"""The fast paths give the physics of the plain ones, without per-step allocation; the benchmark runs."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+from torch.utils.flop_counter import FlopCounterMode
+
+from tdlm_lightning import bench
+from tdlm_lightning.hamiltonian import ForceBuffers, analytic_forces, autograd_forces, layer_energies
+from tdlm_lightning.optim import LangevinOptimizer
+
+
+def test_buffered_forces_are_bit_identical_to_fresh_ones_and_reuse_their_memory(make_state):
+    state, images, labels = make_state(depth=5, replicas=3, n_train=7, width=4, n_input=9, dtype=torch.float32)
+    buffers = ForceBuffers(state, images, labels)
+    pointers = [g.data_ptr() for g in buffers.grads]
+    e_fresh, g_fresh = analytic_forces(state, images, labels)
+    for _ in range(2):  # the second call reuses dirty buffers: nothing may leak from the first
+        e_buf, g_buf = analytic_forces(state, images, labels, out=buffers)
+        assert torch.equal(e_buf, e_fresh)
+        assert all(torch.equal(a, b) for a, b in zip(g_buf, g_fresh))
+    assert [g.data_ptr() for g in g_buf] == pointers
+
+
+def test_box_check_skip_is_bit_identical_to_the_sync_free_fold():
+    # The CPU path skips the fold when every coordinate is inside; the CUDA path always folds.
+    # Folding leaves interior values bit-for-bit unchanged, so the trajectories must be equal.
+    # kT = 0.05 with dt = 0.1 makes ~1% of the walkers hit a wall each step (both branches run).
+    trajectories = []
+    for check in (True, False):
+        x = torch.nn.Parameter(torch.rand(2000, generator=torch.Generator().manual_seed(0)) * 2 - 1)
+        opt = LangevinOptimizer([x], dt=0.1, temperature=0.05, friction=1.0, bounds=(-1.0, 1.0),
+                                generator=torch.Generator().manual_seed(1))
+        opt._check_box = check
+        for _ in range(50):
+            x.grad = -2.0 * x.detach()  # U = -x^2 pushes walkers onto the walls
+            opt.step()
+        trajectories.append((x.detach().clone(), opt.state[x]["velocity"].clone()))
+    (x1, v1), (x2, v2) = trajectories
+    assert torch.equal(x1, x2) and torch.equal(v1, v2)
+    assert x1.abs().max() < 1
+
+
+def test_integrate_allocates_nothing_that_persists_per_step():
+    machine = bench.make_machine(bench.parse_args("--M 12 --N 3 --L 4 --replicas 2".split()))
+    opt = machine.make_optimizer()
+    machine.integrate(3, opt)
+    before = {t.data_ptr() for t in bench._held_tensors(machine, opt)}
+    grads = [p.grad.data_ptr() for p in machine.parameters()]
+    machine.integrate(10, opt)
+    assert {t.data_ptr() for t in bench._held_tensors(machine, opt)} == before
+    assert [p.grad.data_ptr() for p in machine.parameters()] == grads
+
+
+def test_matmul_flop_count_matches_torch_counter_on_the_autograd_reference(make_state):
+    # The counter does not see the analytic path's in-place baddbmm_, so count the products the
+    # autograd reference runs forward and backward: the analytic path does the same ones.
+    state, images, labels = make_state(depth=5, replicas=3, n_train=7, width=4, n_input=9)
+    with FlopCounterMode(display=False) as counter:
+        autograd_forces(state, images, labels)
+    assert counter.get_total_flops() == bench.matmul_flops(M=7, N=4, L=5, R=3, n_input=9)
+
+
+def test_naive_baseline_has_the_same_energy(make_state):
+    state, images, labels = make_state(depth=4, replicas=2, n_train=6, width=3, n_input=8)
+    energies = layer_energies(state, images, labels).sum(dim=1)
+    for a in range(2):
+        naive = bench.NaiveReplica(state, a)(images, labels)
+        torch.testing.assert_close(naive.detach(), energies[a], rtol=1e-12, atol=0)
+
+
+@pytest.mark.filterwarnings("ignore::UserWarning")
+def test_benchmark_runs_end_to_end_on_a_tiny_config(capsys):
+    results = bench.main("--M 16 --N 3 --L 3 --replicas 2 --steps 4 --naive-steps 2 --threads 1".split())
+    out = capsys.readouterr().out
+    for key in ("a", "b", "c", "gflops", "matmul_gflops", "bytes_per_replica"):
+        assert math.isfinite(results[key]) and results[key] > 0, key
+    assert "(b)/(a)" in out and "(c)/(b)" in out and "replica-steps/s" in out
+    # Held memory: state + velocity + force is the floor (3 numbers per degree of freedom).
+    n_dof = 2 * 16 * 3 + 3 * 784 + 1 * 3 * 3 + 2 * 3
+    assert results["bytes_per_replica"] >= 3 * n_dof * 4
+
+
+def test_bench_rejects_bad_sizes():
+    with pytest.raises(SystemExit):
+        bench.parse_args(["--L", "1"])
