@@ -209,7 +209,8 @@ class ThermalMachine(L.LightningModule):
             if self.md_step == faults.KILL_AT_STEP:
                 faults.die()
             for p, g in zip(params, self.forces()[1]):
-                p.grad = g
+                if p.grad is not g:  # the force buffers persist: usually already in place
+                    p.grad = g
             (wrapped if (wrapped is not None and k == n_steps - 1) else raw).step()
             self.md_step += 1
         if n_steps:

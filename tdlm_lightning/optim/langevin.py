@@ -124,6 +124,27 @@ def _mul_(xs: list[Tensor], c: float, foreach: bool) -> None:
             x.mul_(c)
 
 
+def _reflect_outside_(x: Tensor, v: Tensor, low: float, high: float) -> None:
+    """`reflect_` applied to the few elements not strictly inside (low, high), found with host syncs.
+
+    Bit-identical to `reflect_` on the whole tensor (which leaves interior elements unchanged),
+    but one min/max pass when nothing left the box and a gather/scatter of the leavers
+    otherwise, instead of a dozen full-size kernels. For CPU, where a sync costs nothing.
+    """
+    x_min, x_max = torch.aminmax(x)
+    if low < x_min.item() and x_max.item() < high:
+        return
+    flat_x, flat_v = x.view(-1), v.view(-1)
+    leavers = torch.logical_or(flat_x <= low, flat_x >= high).nonzero().squeeze(1)
+    if leavers.numel() == 0:  # NaN: min/max said out, no element is; let reflect_ propagate it
+        reflect_(x, v, low, high)
+        return
+    x_out, v_out = flat_x[leavers], flat_v[leavers]
+    reflect_(x_out, v_out, low, high)
+    flat_x[leavers] = x_out
+    flat_v[leavers] = v_out
+
+
 class LangevinOptimizer(torch.optim.Optimizer):
     r"""Underdamped Langevin dynamics with optional elastic walls (k_B = 1, force = -p.grad).
 
@@ -336,11 +357,10 @@ class LangevinOptimizer(torch.optim.Optimizer):
             if hyper.bounds is not None:
                 low, high = hyper.bounds
                 for x, v, work in zip(xs, vs, works):
-                    if self._check_box:
-                        x_min, x_max = torch.aminmax(x)
-                        if low < x_min.item() and x_max.item() < high:
-                            continue  # reflect_ would leave every (interior) element unchanged
-                    reflect_(x, v, low, high, work=work)
+                    if self._check_box and x.is_contiguous() and v.is_contiguous():
+                        _reflect_outside_(x, v, low, high)
+                    else:
+                        reflect_(x, v, low, high, work=work)
 
         if hyper.scheme == "baoa":
             _add_(vs, grads, -hyper.dt / hyper.mass, foreach)
