@@ -160,3 +160,14 @@ def test_missing_sweep_dir_is_a_usage_error(tmp_path, capsys):
     with pytest.raises(SystemExit) as exc:
         main([str(tmp_path / "nowhere")])
     assert exc.value.code == 2 and "sweep_dir" in capsys.readouterr().err
+
+
+def test_starred_values_interpolate_linearly_in_ln_t():
+    """A curve linear in ln t (the aging form c ~ a - b ln t) is read exactly between its points;
+    outside the measured range there is no value (no extrapolation)."""
+    from tdlm_lightning.analysis.sweep_plots import value_at
+
+    t = np.array([1.0, 10.0, 100.0])
+    y = 0.9 - 0.1 * np.log(t)
+    assert value_at(t, y, 30.0) == pytest.approx(0.9 - 0.1 * math.log(30.0), rel=1e-12)
+    assert math.isnan(value_at(t, y, 200.0)) and math.isnan(value_at(t, y, 0.5))

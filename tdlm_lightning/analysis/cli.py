@@ -10,6 +10,7 @@ among ln alpha, L, T and t_w (a grid over two of them gets the per-run figures o
 from __future__ import annotations
 
 import argparse
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -80,7 +81,9 @@ def _sweep_figures(report: Report, sweep_dir: Path, finished: pd.DataFrame, ids:
     metrics = gather(sweep_dir, finished, "metrics.csv")
     layers = gather(sweep_dir, finished, "layers.csv")
     taus = gather(sweep_dir, finished, "relaxation.csv")
-    used = lambda frame: [ids[r] for r in dict.fromkeys(frame.run)]  # noqa: E731
+
+    def used(frame: pd.DataFrame) -> list[str]:
+        return [ids[r] for r in dict.fromkeys(frame.run)]
 
     if key == "ln_alpha":
         table = sp.final_table(finished)
@@ -122,7 +125,8 @@ def _sweep_figures(report: Report, sweep_dir: Path, finished: pd.DataFrame, ids:
                     used(table))
 
 
-def _phase_diagram(report: Report, finished: pd.DataFrame, layers: pd.DataFrame, key: str | None, used) -> None:
+def _phase_diagram(report: Report, finished: pd.DataFrame, layers: pd.DataFrame, key: str | None,
+                   used: Callable[[pd.DataFrame], list[str]]) -> None:
     title = "phase diagram and xi_s(ln alpha) fit"
     if key != "ln_alpha":
         report.skip(title, "ln alpha takes a single value")
