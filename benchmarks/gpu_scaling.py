@@ -1,0 +1,94 @@
+"""GPU scaling of the TDLM MD step (UNTESTED: no GPU was available when this was written).
+
+    python benchmarks/gpu_scaling.py [--steps 2000] [--tf32] [--cuda-graph] [--out gpu_scaling.json]
+
+Times ThermalMachine.integrate (forces + LangevinOptimizer, outside Lightning) at the paper's
+Fig. 3 shape (M=2000, N=10, L=10, float32 state) for 1, 16, 160 and 600 replicas, then a few
+steps at N=1000 (25x the paper's N_max) to show it runs at all. Prints steps/s, replica-steps/s
+and the projected wall time of the Fig. 3 run (t* = 5e5 MD time = 5e7 steps of dt = 1e-2):
+projection = 5e7 / (steady-state steps/s), i.e. linear in steps, which holds because a step
+does the same work at every t and nothing is measured on most steps (measurements are
+log-spaced: ~10 per decade, a few hundred in 5e7 steps).
+
+--tf32 lets the matrix products use TF32 tensor cores (the state stays float32).
+--cuda-graph captures `--graph-steps` whole MD steps into one CUDA graph and replays it;
+it falls back to eager with a message if capture fails. Neither is tested.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+
+import torch
+
+from tdlm_lightning import bench
+
+PAPER_STEPS = 50_000_000
+
+
+def steady_rate(machine: bench.ThermalMachine, steps: int, graph_steps: int, cuda_graph: bool) -> tuple[float, str]:
+    """Steady-state MD steps per second (after a warm-up), and which path ran."""
+    optimizer = machine.make_optimizer()
+    machine.integrate(20, optimizer)
+    step_fn, path = (lambda: machine.integrate(graph_steps, optimizer)), "eager"
+    if cuda_graph:
+        try:
+            graph = torch.cuda.CUDAGraph()
+            optimizer.generator.graphsafe_get_state()  # raises where the generator is not graph-safe
+            graph.register_generator_state(optimizer.generator)
+            stream = torch.cuda.Stream()
+            stream.wait_stream(torch.cuda.current_stream())
+            with torch.cuda.stream(stream):
+                machine.integrate(graph_steps, optimizer)  # warm-up on the side stream
+            torch.cuda.current_stream().wait_stream(stream)
+            with torch.cuda.graph(graph):
+                machine.integrate(graph_steps, optimizer)
+            step_fn, path = graph.replay, f"cuda graph of {graph_steps} steps"
+        except Exception as error:  # noqa: BLE001 - report and fall back to eager
+            print(f"CUDA graph capture failed ({type(error).__name__}: {error}); eager fallback")
+    repeats = max(steps // graph_steps, 1)
+    step_fn()
+    torch.cuda.synchronize()
+    start = time.perf_counter()
+    for _ in range(repeats):
+        step_fn()
+    torch.cuda.synchronize()
+    return repeats * graph_steps / (time.perf_counter() - start), path
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--steps", type=int, default=2000)
+    parser.add_argument("--replicas", type=int, nargs="+", default=[1, 16, 160, 600])
+    parser.add_argument("--tf32", action="store_true")
+    parser.add_argument("--cuda-graph", action="store_true")
+    parser.add_argument("--graph-steps", type=int, default=50)
+    parser.add_argument("--out", default=None, help="also write the results as JSON here")
+    args = parser.parse_args()
+    if not torch.cuda.is_available():
+        raise SystemExit("no CUDA device: this script is for a GPU (use python -m tdlm_lightning.bench on CPU)")
+    torch.backends.cuda.matmul.allow_tf32 = args.tf32
+    print(f"{torch.cuda.get_device_name()}, torch {torch.__version__}, tf32={args.tf32}")
+    rows = []
+    for width, replicas_list, steps in ((10, args.replicas, args.steps), (1000, [1], 20)):
+        for replicas in replicas_list:
+            shape = bench.parse_args(f"--M 2000 --N {width} --L 10 --replicas {replicas} --device cuda".split())
+            torch.cuda.reset_peak_memory_stats()
+            machine = bench.make_machine(shape)
+            rate, path = steady_rate(machine, steps, min(args.graph_steps, steps), args.cuda_graph)
+            row = {"M": 2000, "N": width, "L": 10, "replicas": replicas, "steps_per_s": rate,
+                   "replica_steps_per_s": rate * replicas, "hours_for_5e7_steps": PAPER_STEPS / rate / 3600,
+                   "peak_gb": torch.cuda.max_memory_allocated() / 1e9, "path": path}
+            rows.append(row)
+            print(json.dumps(row))
+            del machine
+            torch.cuda.empty_cache()
+    if args.out:
+        with open(args.out, "w") as f:
+            json.dump(rows, f, indent=2)
+
+
+if __name__ == "__main__":
+    main()
