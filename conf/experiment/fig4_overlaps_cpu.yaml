@@ -1,5 +1,5 @@
 # @package _global_
-# CPU twin of fig4_overlaps: M = 200, ln alpha = 4.6 (N = 2), (N_s, N_r) = (4, 6), t_w = 10.
+# CPU twin of fig4_overlaps: M = 200, ln alpha = 4.6 (N = 2), (N_s, N_r) = (4, 6), t_w = 100, t* = 400.
 defaults:
   - cpu_base
   - _self_
@@ -8,5 +8,5 @@ ln_alpha: 4.6
 replicas:
   n_samples: 4
   n_replicas: 6
-  t_w: 10.0
-t_max: 130.0
+  t_w: 100.0
+t_max: 500.0
