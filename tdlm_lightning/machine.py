@@ -110,6 +110,10 @@ class ThermalMachine(L.LightningModule):
         """MD time t = md_step * dt."""
         return self.md_step * self.hparams.dt
 
+    def elapsed(self, t_w: float) -> float:
+        """MD time since t_w, counted in whole steps (so equal for every t_w at equal step gaps)."""
+        return (self.md_step - md_steps(t_w, self.hparams.dt, "t_w")) * self.hparams.dt
+
     def spins(self, layer: int) -> Tensor:
         """S_l, [R, M, N], for hidden layer l = 1..L-1."""
         return self.S[layer - 1]

@@ -120,3 +120,24 @@ def test_tidy_file_tensorboard_and_figures_agree(spawned_run):
     last = last[last.step == last.step.max()].sort_values("layer")
     np.testing.assert_allclose(layers.q_star, last["mean"])
     assert set(layers.phase) <= {"liquid", "solid"}
+
+
+def test_aging_correlations_decay_slower_for_larger_waiting_times(tiny_config, tmp_path):
+    """c(t, t_w) decays more slowly for a later t_w (the system cools and slows down).
+
+    friction 0.1 cools the hot random start within t ~ 10, so t_w = 2 (still hot) and t_w = 10
+    differ by far more than the sample noise: measured here, c(t, 10)/c(0, 10) ~ 0.9 against
+    c(t, 2)/c(0, 2) ~ 0.35-0.65 for t = 1.6-6; the test asks only for the ordering.
+    """
+    cfg = tiny_config("replicas.n_samples=3", "t_max=40", "observe.t_w_auto=[2,10]", "dynamics.friction=0.1",
+                      "observe.points_per_decade=5")
+    execute(build_run(cfg, tmp_path / "run"))
+    frame = pd.read_csv(tmp_path / "run" / "metrics.csv")
+    c = frame[(frame.quantity == "c") & (frame.layer == 0)].pivot_table(index="t", columns="t_w", values="mean")
+    c = c.dropna()
+    assert len(c) > 10  # the two grids share their points (t counted in whole steps)
+    late = c[(c.index >= 1.0)]
+    assert len(late) >= 3
+    assert (late[10.0] > late[2.0]).all()
+    normalised = late / c.iloc[0]
+    assert (normalised[10.0] > normalised[2.0]).all()

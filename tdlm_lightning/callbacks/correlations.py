@@ -112,7 +112,7 @@ class CorrelationMonitor(ClockedObserver):
         """Rows for layers 1..n and the global average (layer 0) of per-replica values."""
         layers = list(range(len(per_layer) + 1))
         values = torch.stack([global_average(per_layer), *per_layer], dim=1)
-        t = machine.time - t_w
+        t = machine.elapsed(t_w)
         tags = {l: f"{quantity}/tw={t_w:g}/{'global' if l == 0 else f'l{l:02d}'}" for l in layers}
         stats = self.recorder.record_replicas(machine, quantity, values, layers, tags, t_w=t_w)
         if t > 0:
@@ -133,7 +133,7 @@ class CorrelationMonitor(ClockedObserver):
         groups = {"q": _spin_layers(state), "Q": _weight_layers(state)}
         if self.test_overlaps:
             groups["q_test"] = forward(machine.state, machine.test_images, "sign")[0]
-        t = machine.time - self.spawn_t_w
+        t = machine.elapsed(self.spawn_t_w)
         n_s, n_r = machine.n_samples, machine.n_replicas
         for quantity, layers in groups.items():
             matrices = torch.stack([overlap_matrix(x) for x in layers])

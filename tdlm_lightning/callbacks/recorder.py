@@ -53,7 +53,7 @@ class RunRecorder(L.Callback):
         per_sample = sample_means(values, machine.n_samples, machine.n_replicas)
         mean, sem = mean_and_sem(per_sample)
         stats = torch.stack([mean, sem]).double().cpu().numpy()
-        t = machine.time - t_w
+        t = machine.elapsed(t_w)
         for k, layer in enumerate(layers):
             self.record(tag_of_layer.get(layer), quantity, layer, t_w, t, machine.md_step,
                         stats[0, k], stats[1, k], machine.n_samples)
