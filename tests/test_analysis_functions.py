@@ -228,3 +228,20 @@ def test_plot_helpers():
     plot_pq(within, cross, ax_pq, bins=15)
     total, same, different = (patch.get_data().values for patch in ax_pq.patches)
     np.testing.assert_allclose(same + different, total, rtol=1e-12)  # the parts add up to P(Q)
+
+
+def test_normalised_relaxation_time_exists_where_the_paper_threshold_is_never_crossed():
+    """c = A exp(-t/tau) with A = <S^2> = 0.2 < 1/e: the paper's tau is undefined (NaN), the
+    normalised one recovers tau to the ln t interpolation error (< 1e-3 at 10 points/decade)."""
+    import pandas as pd
+
+    from tdlm_lightning.analysis.relaxation import normalised, relaxation_times
+
+    t = np.concatenate([[0.0], 10 ** np.arange(-2, 3.01, 0.1)])
+    rows = [("c", layer, 5.0, ti, 0, amplitude * np.exp(-ti / tau), 0.0, 2)
+            for layer, amplitude, tau in ((1, 0.2, 3.0), (2, 0.9, 30.0)) for ti in t]
+    df = pd.DataFrame(rows, columns=["quantity", "layer", "t_w", "t", "step", "mean", "sem", "n"])
+    paper = relaxation_times(df, "c").set_index("layer").tau
+    assert np.isnan(paper[1]) and abs(paper[2] - 30.0 * np.log(0.9 * np.e)) < 1e-2 * 30
+    scaled = relaxation_times(normalised(df, "c"), "c").set_index("layer").tau
+    np.testing.assert_allclose(scaled.to_numpy(), [3.0, 30.0], rtol=1e-3)

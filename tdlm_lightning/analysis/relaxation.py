@@ -50,6 +50,19 @@ def relaxation_time(t: np.ndarray, c: np.ndarray, threshold: float = 1 / math.e)
     return math.exp(log_t)
 
 
+def normalised(df: pd.DataFrame, quantity: str) -> pd.DataFrame:
+    """The curves of `quantity` divided by their t = 0 value, c(t, t_w) / c(0, t_w).
+
+    The paper's tau_l^c is where the un-normalised c_l crosses 1/e, which presupposes
+    c_l(0, t_w) = <S_l^2> ~ 1 (saturated spins). Where <S_l^2> < 1/e already at t_w the crossing
+    does not exist; the normalised curve still has a 1/e time, reported beside the paper's.
+    """
+    rows = df[df["quantity"] == quantity]
+    start = rows[rows["t"] == 0].set_index(["layer", "t_w"])["mean"]
+    keys = pd.MultiIndex.from_frame(rows[["layer", "t_w"]])
+    return rows.assign(mean=rows["mean"].to_numpy() / start.reindex(keys).to_numpy())
+
+
 def relaxation_times(df: pd.DataFrame, quantity: str, threshold: float = 1 / math.e) -> pd.DataFrame:
     """tau for every (layer, t_w) curve of `quantity` in a tidy correlation table.
 

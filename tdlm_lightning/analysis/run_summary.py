@@ -1,6 +1,7 @@
 """Per-run physics from a run's tidy table: E*, A*, tau_l^c, tau_l^C, q_l*, liquid/solid layers.
 
-Written next to the run's metrics.csv as `relaxation.csv` (quantity, layer, t_w, tau) and
+Written next to the run's metrics.csv as `relaxation.csv` (quantity, layer, t_w, tau: the paper's
+un-normalised 1/e crossing; tau_normalised: the 1/e crossing of c(t, t_w) / c(0, t_w)) and
 `layers.csv` (layer, q_star, q_star_sem, q_test_star, q_test_star_sem, phase), and summarised
 in run.json. It reads only the tidy table, so it works the same on a finished run directory.
 """
@@ -14,7 +15,7 @@ import numpy as np
 import pandas as pd
 
 from tdlm_lightning.analysis.phases import classify_layers, solid_depth
-from tdlm_lightning.analysis.relaxation import relaxation_times
+from tdlm_lightning.analysis.relaxation import normalised, relaxation_times
 
 RELAXATION_FILE = "relaxation.csv"
 LAYERS_FILE = "layers.csv"
@@ -55,8 +56,10 @@ def summarize_run(frame: pd.DataFrame, depth: int, spawn_t_w: float | None, run_
         if not last.empty:
             summary[f"{name}_final"] = float(last["mean"].iloc[0])
             summary[f"{name}_final_sem"] = float(last["sem"].iloc[0])
-    taus = pd.concat([relaxation_times(frame, q) for q in ("c", "C") if (frame.quantity == q).any()]
-                     or [pd.DataFrame(columns=["quantity", "layer", "t_w", "tau"])], ignore_index=True)
+    taus = pd.concat([relaxation_times(frame, q).assign(tau_normalised=relaxation_times(normalised(frame, q), q).tau)
+                      for q in ("c", "C") if (frame.quantity == q).any()]
+                     or [pd.DataFrame(columns=["quantity", "layer", "t_w", "tau", "tau_normalised"])],
+                     ignore_index=True)
     profile = layer_profile(frame, spawn_t_w) if spawn_t_w is not None else pd.DataFrame()
     if not profile.empty:
         if len(profile) != depth - 1:
