@@ -120,6 +120,10 @@ def _sweep_figures(report: Report, sweep_dir: Path, finished: pd.DataFrame, ids:
     else:
         report.save("relaxation_vs_tw", "tau_l^c(t_w) and tau_l^C(t_w)", "Figs. 3b, S3",
                     sp.plot_relaxation_vs_tw(taus), taus, used(taus))
+        if "tau_normalised" in taus:
+            report.save("relaxation_normalised_vs_tw", "tau_l^c(t_w), tau_l^C(t_w) of the normalised c(t,t_w)/c(0,t_w)",
+                        "Figs. 3b, S3 (normalised variant)", sp.plot_relaxation_vs_tw(taus, "tau_normalised"), taus,
+                        used(taus))
         table = sp.starred_vs_tw(metrics)
         report.save("starred_vs_tw", "c*, C*, q*, Q* vs t_w", "Fig. 2h", sp.plot_starred_vs_tw(table), table,
                     used(table))

@@ -139,8 +139,11 @@ def _edges(centres: np.ndarray) -> np.ndarray:
     return np.concatenate([[2 * centres[0] - mid[0]], mid, [2 * centres[-1] - mid[-1]]])
 
 
-def plot_relaxation_vs_tw(taus: pd.DataFrame) -> plt.Figure:
-    """tau_l^c(t_w) and tau_l^C(t_w), one line per layer (Figs. 3b, S3); NaN taus (no 1/e crossing) are gaps."""
+def plot_relaxation_vs_tw(taus: pd.DataFrame, column: str = "tau") -> plt.Figure:
+    """tau_l^c(t_w) and tau_l^C(t_w), one line per layer (Figs. 3b, S3); NaN taus (no 1/e crossing) are gaps.
+
+    `column` "tau" is the paper's definition, "tau_normalised" the 1/e time of c(t, t_w)/c(0, t_w).
+    """
     fig, axes = plt.subplots(1, 2, figsize=(10, 4))
     cmap = plt.get_cmap("viridis")
     for ax, quantity in zip(axes, ("c", "C")):
@@ -148,8 +151,9 @@ def plot_relaxation_vs_tw(taus: pd.DataFrame) -> plt.Figure:
         layers = sorted(rows.layer.unique())
         for k, layer in enumerate(layers):
             r = rows[rows.layer == layer].sort_values("t_w")
-            ax.loglog(r.t_w, r.tau, "o-", ms=3, color=cmap(k / max(1, len(layers) - 1)), label=f"l={layer}")
-        ax.set(xlabel="t_w (MD time)", ylabel=rf"$\tau_l^{quantity}$", title=f"{quantity}_l(tau, t_w) = 1/e")
+            ax.loglog(r.t_w, r[column], "o-", ms=3, color=cmap(k / max(1, len(layers) - 1)), label=f"l={layer}")
+        what = f"{quantity}_l(tau, t_w)" + (f" / {quantity}_l(0, t_w)" if column == "tau_normalised" else "")
+        ax.set(xlabel="t_w (MD time)", ylabel=rf"$\tau_l^{quantity}$", title=f"{what} = 1/e")
         if layers:
             ax.legend(fontsize=6, ncol=2)
     fig.tight_layout()
