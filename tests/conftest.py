@@ -12,6 +12,13 @@ from tdlm_lightning.hamiltonian import TdlmState
 torch.set_num_threads(1)
 
 
+def run_langevin(opt, x: torch.Tensor, dudx, steps: int) -> None:
+    """`steps` optimizer steps of a single tensor x in the potential whose gradient is dudx."""
+    for _ in range(steps):
+        x.grad = dudx(x.detach())
+        opt.step()
+
+
 def random_state(depth: int, replicas: int, n_train: int, width: int, n_input: int, dtype=torch.float64,
                  seed: int = 0) -> tuple[TdlmState, torch.Tensor, torch.Tensor]:
     """A uniform random state in (-1, 1) with +/-1 images and one-hot +/-1 labels."""

@@ -16,23 +16,9 @@ import pytest
 import torch
 from scipy import integrate, stats
 
+from conftest import run_langevin as _run
+
 from tdlm_lightning.optim import LangevinOptimizer, reflect_
-
-
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    """1e5-element kernels gain little from a second thread, and an oversubscribed CPU (other
-    jobs running) makes torch's intra-op thread barriers ~100x slower."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
-
-
-def _run(opt: LangevinOptimizer, x: torch.Tensor, dudx, steps: int) -> None:
-    for _ in range(steps):
-        x.grad = dudx(x.detach())
-        opt.step()
 
 
 @pytest.mark.parametrize(
