@@ -41,20 +41,30 @@ def assert_same_run(a: Path, b: Path) -> None:
         assert torch.equal(p["velocity"], q["velocity"])
 
 
-@pytest.fixture(scope="module", params=["float32", "float64"])
-def reference(request, tmp_path_factory):
-    dtype = request.param
-    run_dir = tmp_path_factory.mktemp(f"reference_{dtype}") / "run"
-    result = train(run_dir, f"machine.dtype={dtype}")
-    assert result.returncode == 0, result.stderr[-2000:]
-    return dtype, run_dir
+@pytest.fixture(scope="module")
+def reference(tmp_path_factory):
+    """The uninterrupted run per dtype, made on first use and shared by the module's tests."""
+    runs: dict[str, Path] = {}
+
+    def get(dtype: str) -> Path:
+        if dtype not in runs:
+            run_dir = tmp_path_factory.mktemp(f"reference_{dtype}") / "run"
+            result = train(run_dir, f"machine.dtype={dtype}")
+            assert result.returncode == 0, result.stderr[-2000:]
+            runs[dtype] = run_dir
+        return runs[dtype]
+
+    return get
 
 
-@pytest.mark.parametrize("kills", [[31], [97], [40, 112]], ids=["before_t_w", "after_t_w", "two_kills"])
-def test_killed_and_resumed_run_is_bit_identical(reference, tmp_path, kills):
-    dtype, ref = reference
-    if dtype == "float64" and kills != [97]:
-        pytest.skip("float64 is checked on the kill after t_w; the float32 cases cover the rest")
+# float32 for every kill pattern; float64 on the kill after t_w.
+KILLS = [("float32", [31]), ("float32", [97]), ("float32", [40, 112]), ("float64", [97])]
+
+
+@pytest.mark.parametrize("dtype,kills", KILLS, ids=["f32_before_t_w", "f32_after_t_w", "f32_two_kills",
+                                                    "f64_after_t_w"])
+def test_killed_and_resumed_run_is_bit_identical(reference, tmp_path, dtype, kills):
+    ref = reference(dtype)
     run_dir = tmp_path / "run"
     for step in kills:
         killed = train(run_dir, f"machine.dtype={dtype}", "ckpt_path=last", fault=f"step:{step}")
@@ -67,9 +77,7 @@ def test_killed_and_resumed_run_is_bit_identical(reference, tmp_path, kills):
 
 
 def test_kill_during_a_write_leaves_the_previous_version_and_resume_completes(reference, tmp_path):
-    dtype, ref = reference
-    if dtype == "float64":
-        pytest.skip("one dtype is enough for the file-level check")
+    ref = reference("float32")
     run_dir = tmp_path / "run"
     killed = train(run_dir, "ckpt_path=last", fault="write:metrics.csv:25")
     assert killed.returncode == -9
@@ -85,10 +93,8 @@ def test_kill_during_a_write_leaves_the_previous_version_and_resume_completes(re
 
 
 def test_resume_with_changed_physics_is_refused(reference, tmp_path):
-    dtype, ref = reference
-    if dtype == "float64":
-        pytest.skip("dtype-independent")
-    result = train(tmp_path / "x", f"machine.dtype={dtype}", "machine.width=5",
+    ref = reference("float32")
+    result = train(tmp_path / "x", "machine.width=5",
                    f"ckpt_path={ref / 'checkpoints' / 'last.ckpt'}", "data.n_train=20")
     assert result.returncode != 0
     assert "width: checkpoint 4 vs config 5" in result.stderr
