@@ -22,7 +22,7 @@ from torch import Tensor, nn
 
 from tdlm_lightning import faults
 from tdlm_lightning.feedforward import accuracy
-from tdlm_lightning.hamiltonian import FORCE_PATHS, TdlmState
+from tdlm_lightning.hamiltonian import FORCE_PATHS, ForceBuffers, TdlmState
 from tdlm_lightning.optim import LangevinOptimizer
 
 DTYPES = {"float32": torch.float32, "float64": torch.float64}
@@ -79,6 +79,7 @@ class ThermalMachine(L.LightningModule):
         self.interrupt_requested = False  # set by a signal handler: stop at the next MD step
         self._force_fn = FORCE_PATHS[forces]
         self._cache: tuple[int, Tensor, TdlmState] | None = None
+        self._force_buffers: ForceBuffers | None = None
 
         generator = torch.Generator().manual_seed(seed)
         real = DTYPES[dtype]
@@ -157,14 +158,11 @@ class ThermalMachine(L.LightningModule):
             self._cache = (self.md_step, energies, grads)
         return self._cache[1], self._cache[2]
 
-    def _force_workspace(self, state: TdlmState) -> Any:
+    def _force_workspace(self, state: TdlmState) -> ForceBuffers:
         """The preallocated force buffers, made anew when the shapes change (a replica spawn)."""
-        from tdlm_lightning.hamiltonian import ForceBuffers
-
-        buffers = getattr(self, "_force_buffers", None)
-        if buffers is None or not buffers.fits(state, self.images, self.labels):
-            buffers = self._force_buffers = ForceBuffers(state, self.images, self.labels)
-        return buffers
+        if self._force_buffers is None or not self._force_buffers.fits(state, self.images, self.labels):
+            self._force_buffers = ForceBuffers(state, self.images, self.labels)
+        return self._force_buffers
 
     def energies(self) -> Tensor:
         """Per-replica layer energies [R, L] at the current step."""
