@@ -79,7 +79,8 @@ SCHEMA: dict[str, Key] = {
     "machine.width": Key("int", "N, neurons per hidden layer", allowed=">= 1", check=_at_least(1)),
     "machine.depth": Key("int", "L, number of layers of weights (L-1 hidden layers)", allowed=">= 2",
                          check=_at_least(2)),
-    "machine.n_input": Key("int", "N0, input neurons (784 for MNIST)", allowed="784 for MNIST", check=_at_least(1)),
+    "machine.n_input": Key("int", "N0, input neurons (28 x 28 MNIST pixels)", allowed="784",
+                           check=lambda x: x == 784),
     "machine.n_output": Key("int", "N_L, output neurons (2 for two digits)", allowed="2", check=lambda x: x == 2),
     "machine.forces": Key("choice", "force computation", choices=("analytic", "autograd")),
     "machine.dtype": Key("choice", "floating point type of the state", choices=("float32", "float64")),
@@ -274,7 +275,8 @@ def schema_table() -> str:
     """The README's markdown table of every key."""
     lines = ["| key | meaning | unit | allowed |", "|---|---|---|---|"]
     for key, spec in SCHEMA.items():
-        allowed = " \\| ".join(spec.choices) if spec.choices else spec.allowed
+        allowed = " \\| ".join(spec.choices) if spec.choices else "true \\| false" if spec.base == "bool" \
+            else spec.allowed
         if spec.nullable:
             allowed = f"null or {allowed}" if allowed else "null or a value"
         lines.append(f"| `{key}` | {spec.meaning} | {spec.unit} | {allowed} |")
