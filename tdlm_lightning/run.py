@@ -73,7 +73,7 @@ def prepare_config(cfg: DictConfig) -> dict[str, Any]:
     return ratio
 
 
-def observers(cfg: DictConfig, recorder: RunRecorder) -> list[L.Callback]:
+def observers(cfg: DictConfig, recorder: RunRecorder, checkpoint: MdCheckpoint) -> list[L.Callback]:
     """The measuring callbacks in the order they must run at a shared step.
 
     The spawner runs before the correlation monitor, so that at t_w the snapshot and the t = 0
@@ -82,7 +82,7 @@ def observers(cfg: DictConfig, recorder: RunRecorder) -> list[L.Callback]:
     obs, rep = cfg.observe, cfg.replicas
     callbacks: list[L.Callback] = [TrainingMonitor(recorder, obs.points_per_decade)]
     if rep.n_replicas > 1:
-        callbacks.append(ReplicaSpawner(rep.n_replicas, rep.t_w))
+        callbacks.append(ReplicaSpawner(rep.n_replicas, rep.t_w, checkpoint))
     if rep.t_w is not None or obs.t_w_auto:
         callbacks.append(CorrelationMonitor(
             recorder, obs.points_per_decade, spawn_t_w=rep.t_w, n_replicas=rep.n_replicas,
@@ -125,14 +125,14 @@ def build_run(cfg: DictConfig, run_dir: str | Path) -> Run:
         seed=cfg.seed,
     )
     recorder = RunRecorder(run_dir)
-    callbacks = observers(cfg, recorder)
+    checkpoint = MdCheckpoint(run_dir, cfg.checkpoint.every_steps, cfg.checkpoint.on_signal)
+    callbacks = observers(cfg, recorder, checkpoint)
     if cfg.trainer.enable_progress_bar:
         callbacks.append(MdProgressBar(recorder))
     callbacks.append(recorder)  # after the observers: it flushes what they recorded
     if cfg.guard.enabled:  # before the checkpoint: a bad state never overwrites the last good one
         callbacks.append(DivergenceGuard(cfg.guard.kinetic_temperature_max, cfg.guard.kinetic_temperature_min,
                                          cfg.guard.window))
-    checkpoint = MdCheckpoint(run_dir, cfg.checkpoint.every_steps, cfg.checkpoint.on_signal)
     callbacks.append(checkpoint)  # last: files on disk are never behind the checkpoint
     loggers = [TensorBoardLogger(save_dir=str(run_dir), name="tensorboard", version="")] if cfg.logger.tensorboard \
         else []

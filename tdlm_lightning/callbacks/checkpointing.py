@@ -23,6 +23,7 @@ from tdlm_lightning.atomic import atomic_write
 log = logging.getLogger(__name__)
 CHECKPOINT_DIR = "checkpoints"
 LAST = "last.ckpt"
+BEFORE_SPAWN = "before_t_w.ckpt"  # the state just before the replica spawn, for branching new t_w
 SIGNALS = (signal.SIGTERM, signal.SIGUSR1)
 
 
@@ -76,8 +77,9 @@ class MdCheckpoint(L.Callback):
             signal.signal(sig, handler)
         self._previous_handlers.clear()
 
-    def save(self, trainer: L.Trainer) -> None:
+    def save(self, trainer: L.Trainer, name: str = LAST) -> None:
+        """Write the full checkpoint atomically to checkpoints/<name>."""
         if not trainer.is_global_zero:
             return
         checkpoint = trainer._checkpoint_connector.dump_checkpoint(weights_only=False)
-        atomic_write(self.path, lambda f: torch.save(checkpoint, f))
+        atomic_write(self.path.with_name(name), lambda f: torch.save(checkpoint, f))
