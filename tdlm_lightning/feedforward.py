@@ -32,11 +32,10 @@ def _activate(field: Tensor, activation: str, fan_in: int) -> Tensor:
 
 def forward(state: TdlmState, images: Tensor, activation: str) -> tuple[list[Tensor], Tensor]:
     """Hidden representations [R, M, N] for l = 1..L-1 and the output local field [R, M, N_L]."""
-    weights = [state.J_in, *state.J_mid.unbind(0)]
     R = state.J_in.shape[0]
     x = images.expand(R, -1, -1)
     hidden = []
-    for J in weights:
+    for J in state.weight_layers()[:-1]:
         x = _activate(torch.bmm(x, J.transpose(1, 2)), activation, J.shape[-1])
         hidden.append(x)
     return hidden, torch.bmm(x, state.J_out.transpose(1, 2))

@@ -32,6 +32,14 @@ class TdlmState(NamedTuple):
     J_mid: Tensor
     J_out: Tensor
 
+    def spin_layers(self) -> list[Tensor]:
+        """S_1..S_{L-1}, each [R, M, N] (views)."""
+        return list(self.S.unbind(0))
+
+    def weight_layers(self) -> list[Tensor]:
+        """J_1..J_L, each [R, N_l, N_{l-1}] (views)."""
+        return [self.J_in, *self.J_mid.unbind(0), self.J_out]
+
 
 class ForceBuffers:
     """Preallocated gradients and per-layer temporaries for `analytic_forces` (no allocation per call).
@@ -123,11 +131,10 @@ def analytic_forces(
 
 def reference_layer_energies(state: TdlmState, images: Tensor, labels: Tensor) -> Tensor:
     """Energies [R, L] written layer by layer, straight from Appendix B (for autograd and tests)."""
-    S, J_in, J_mid, J_out = state
-    spins = [images.expand(S.shape[1], -1, -1), *S.unbind(0), labels.expand(S.shape[1], -1, -1)]
-    weights = [J_in, *J_mid.unbind(0), J_out]
+    R = state.J_in.shape[0]
+    spins = [images.expand(R, -1, -1), *state.spin_layers(), labels.expand(R, -1, -1)]
     energies = []
-    for l, J in enumerate(weights, start=1):
+    for l, J in enumerate(state.weight_layers(), start=1):
         residual = spins[l] - torch.tanh(spins[l - 1] @ J.transpose(1, 2))
         # vector_norm's backward takes the subgradient 0 at a zero residual (no NaN).
         energies.append(torch.linalg.vector_norm(residual, dim=(1, 2)))

@@ -31,7 +31,8 @@ from tdlm_lightning.atomic import atomic_write
 from tdlm_lightning.callbacks.clocked import ClockedObserver
 from tdlm_lightning.callbacks.recorder import RunRecorder
 from tdlm_lightning.feedforward import forward
-from tdlm_lightning.machine import md_steps
+from tdlm_lightning.hamiltonian import TdlmState
+from tdlm_lightning.machine import REPLICA_DIM, md_steps
 from tdlm_lightning.observables import (
     auto_correlation,
     global_average,
@@ -42,14 +43,6 @@ from tdlm_lightning.observables import (
 from tdlm_lightning.schedule import EventClock, log_spaced_steps, log_time_index
 
 OVERLAPS_FILE = "overlaps.npz"
-
-
-def _spin_layers(state: tuple[Tensor, ...]) -> list[Tensor]:
-    return list(state[0].unbind(0))
-
-
-def _weight_layers(state: tuple[Tensor, ...]) -> list[Tensor]:
-    return [state[1], *state[2].unbind(0), state[3]]
 
 
 class CorrelationMonitor(ClockedObserver):
@@ -123,14 +116,17 @@ class CorrelationMonitor(ClockedObserver):
         reference = self.snapshots[t_w]
         grow = machine.n_total // reference[1].shape[0]
         if grow > 1:  # a snapshot taken before the spawn serves all replicas of its sample
-            reference = tuple(r.repeat_interleave(grow, dim=d) for r, d in zip(reference, (1, 0, 1, 0)))
+            reference = tuple(r.repeat_interleave(grow, dim=d) for r, d in zip(reference, REPLICA_DIM.values()))
             self.snapshots[t_w] = reference
-        for quantity, split in (("c", _spin_layers), ("C", _weight_layers)):
-            per_layer = [auto_correlation(x, x0) for x, x0 in zip(split(state), split(reference))]
+        now, then = TdlmState(*state), TdlmState(*reference)
+        for quantity, now_layers, then_layers in (("c", now.spin_layers(), then.spin_layers()),
+                                                  ("C", now.weight_layers(), then.weight_layers())):
+            per_layer = [auto_correlation(x, x0) for x, x0 in zip(now_layers, then_layers)]
             self._layer_values(machine, quantity, t_w, per_layer)
 
     def _replica_correlations(self, machine: L.LightningModule, state: tuple[Tensor, ...], keep: bool) -> None:
-        groups = {"q": _spin_layers(state), "Q": _weight_layers(state)}
+        now = TdlmState(*state)
+        groups = {"q": now.spin_layers(), "Q": now.weight_layers()}
         if self.test_overlaps:
             groups["q_test"] = forward(machine.state, machine.test_images, "sign")[0]
         t = machine.elapsed(self.spawn_t_w)

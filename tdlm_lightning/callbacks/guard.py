@@ -19,11 +19,18 @@ from typing import Any
 import lightning as L
 import torch
 
+from tdlm_lightning.machine import REPLICA_DIM
+
 HEADROOM = 10.0
 
 
 class DivergenceError(RuntimeError):
     """The trajectory became non-finite or left the allowed kinetic-temperature band."""
+
+
+def _per_layer(tensor: torch.Tensor, name: str) -> torch.Tensor:
+    """[n_layers, rest] of a state tensor: layer-major tensors (replica dim 1) split by layer."""
+    return tensor.flatten(1) if REPLICA_DIM[name] == 1 else tensor.reshape(1, -1)
 
 
 def _layer_names(depth: int) -> dict[str, list[str]]:
@@ -61,7 +68,7 @@ class DivergenceGuard(L.Callback):
                                   "forces from a dt too large or a corrupted state)")
         for name, layers in names.items():
             tensor = getattr(machine, name).detach()
-            per_layer = tensor.isfinite().flatten(1 if name in ("S", "J_mid") else 0).all(dim=-1).reshape(-1)
+            per_layer = _per_layer(tensor.isfinite(), name).all(dim=-1)
             if not per_layer.all():
                 which = layers[int((~per_layer).nonzero()[0])] if len(layers) > 1 else layers[0]
                 raise DivergenceError(f"MD step {step}: {which} has non-finite entries (likely cause: dt too large)")
@@ -90,7 +97,7 @@ class DivergenceGuard(L.Callback):
         mass = machine.hparams.mass
         for name, layers in names.items():
             velocity = optimizer.state[getattr(machine, name)]["velocity"]
-            per_layer = velocity.square().flatten(1 if name in ("S", "J_mid") else 0).mean(dim=-1).reshape(-1) * mass
+            per_layer = _per_layer(velocity.square(), name).mean(dim=-1) * mass
             for label, value in zip(layers, per_layer.tolist()):
                 if value > best[1]:
                     best = (label, value)
