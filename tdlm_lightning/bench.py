@@ -138,7 +138,7 @@ def _held_tensors(machine: ThermalMachine, optimizer: torch.optim.Optimizer) -> 
     buffers = getattr(machine, "_force_buffers", None)
     if buffers is not None:
         tensors += [*buffers.grads, *(v for v in vars(buffers).values() if isinstance(v, Tensor))]
-    tensors += [cached[1] for cached in getattr(optimizer, "_noise", {}).values()]
+    tensors += optimizer._noise.buffers()
     tensors += [t for work in getattr(optimizer, "_work", {}).values() for t in work]
     return tensors
 

@@ -10,7 +10,7 @@ from torch.utils.flop_counter import FlopCounterMode
 
 from tdlm_lightning import bench
 from tdlm_lightning.hamiltonian import ForceBuffers, analytic_forces, autograd_forces, layer_energies
-from tdlm_lightning.optim import LangevinOptimizer
+from tdlm_lightning.optim import LangevinOptimizer, langevin, reflect_
 
 
 def test_buffered_forces_are_bit_identical_to_fresh_ones_and_reuse_their_memory(make_state):
@@ -42,6 +42,40 @@ def test_box_check_skip_is_bit_identical_to_the_sync_free_fold():
     (x1, v1), (x2, v2) = trajectories
     assert torch.equal(x1, x2) and torch.equal(v1, v2)
     assert x1.abs().max() < 1
+
+
+@pytest.mark.parametrize(
+    "case",
+    ["inside", "few rows", "leavers everywhere", "tail only", "nan", "small tensor", "far out"],
+)
+def test_row_wise_box_check_is_bit_identical_to_the_full_fold(case):
+    # _reflect_outside_ folds only the rows of BOX_CHECK_ROW elements that hold a leaver.
+    g = torch.Generator().manual_seed(3)
+    n = 50 * langevin.BOX_CHECK_ROW + 37 if case != "small tensor" else 100
+    x = torch.rand(n, generator=g) * 1.8 - 0.9
+    v = torch.randn(n, generator=g)
+    where = {
+        "inside": [],
+        "few rows": [5, 6, 3 * langevin.BOX_CHECK_ROW + 1, 40 * langevin.BOX_CHECK_ROW],
+        "leavers everywhere": list(range(0, n, 97)),
+        "tail only": [n - 3],
+        "nan": [7, 2 * langevin.BOX_CHECK_ROW],
+        "small tensor": [0, 99],
+        "far out": [11, 12],
+    }[case]
+    for k, i in enumerate(where):
+        x[i] = (1.0 + 1e-3 * (k + 1)) * (-1) ** k
+    if case == "nan":
+        x[where[0]] = math.nan
+    if case == "far out":
+        x[where] = torch.tensor([5.5, -6.5])  # three bounces each: v flips
+    x_fast, v_fast, x_full, v_full = x.clone(), v.clone(), x.clone(), v.clone()
+    langevin._reflect_outside_(x_fast, v_fast, -1.0, 1.0)
+    reflect_(x_full, v_full, -1.0, 1.0)
+    assert torch.equal(x_fast.nan_to_num(5.0), x_full.nan_to_num(5.0))
+    assert torch.equal(v_fast.nan_to_num(5.0), v_full.nan_to_num(5.0))
+    finite = x_full.isfinite()
+    assert (x_full[finite].abs() < 1).all() and int((v_full != v).sum()) == len(where) - (case == "nan")
 
 
 def test_integrate_allocates_nothing_that_persists_per_step():

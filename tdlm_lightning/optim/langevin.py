@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import math
 import numbers
+import os
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from typing import Any
@@ -16,6 +17,7 @@ from typing import Any
 import torch
 from torch import Tensor
 
+from tdlm_lightning.optim.noise import NoisePlan, NoiseSource, plan_of
 from tdlm_lightning.optim.walls import Workspace, reflect_, reflect_workspace
 
 __all__ = ["LangevinOptimizer"]
@@ -124,25 +126,41 @@ def _mul_(xs: list[Tensor], c: float, foreach: bool) -> None:
             x.mul_(c)
 
 
-def _reflect_outside_(x: Tensor, v: Tensor, low: float, high: float) -> None:
-    """`reflect_` applied to the few elements not strictly inside (low, high), found with host syncs.
+BOX_CHECK_ROW = 1024
+"""Row length of the CPU box check: only rows holding a coordinate outside the box are folded."""
 
-    Bit-identical to `reflect_` on the whole tensor (which leaves interior elements unchanged),
-    but one min/max pass when nothing left the box and a gather/scatter of the leavers
-    otherwise, instead of a dozen full-size kernels. For CPU, where a sync costs nothing.
+
+def _reflect_outside_(x: Tensor, v: Tensor, low: float, high: float) -> None:
+    """`reflect_` applied only where coordinates are not strictly inside (low, high), via host syncs.
+
+    Bit-identical to `reflect_` on the whole tensor (which leaves interior elements unchanged):
+    one min/max pass when nothing left the box; otherwise per-row minima and maxima (rows of
+    `BOX_CHECK_ROW` elements) find the rows holding a leaver, and only those rows are folded.
+    A NaN fails every comparison, so its row is folded too, as `reflect_` would. For CPU, where
+    a sync costs nothing and a dozen full-size kernels cost a lot.
     """
     x_min, x_max = torch.aminmax(x)
     if low < x_min.item() and x_max.item() < high:
         return
     flat_x, flat_v = x.view(-1), v.view(-1)
-    leavers = torch.logical_or(flat_x <= low, flat_x >= high).nonzero().squeeze(1)
-    if leavers.numel() == 0:  # NaN: min/max said out, no element is; let reflect_ propagate it
+    n_rows = flat_x.numel() // BOX_CHECK_ROW
+    body = n_rows * BOX_CHECK_ROW
+    if n_rows < 4:
         reflect_(x, v, low, high)
         return
-    x_out, v_out = flat_x[leavers], flat_v[leavers]
-    reflect_(x_out, v_out, low, high)
-    flat_x[leavers] = x_out
-    flat_v[leavers] = v_out
+    rows_x, rows_v = flat_x[:body].view(n_rows, BOX_CHECK_ROW), flat_v[:body].view(n_rows, BOX_CHECK_ROW)
+    inside = torch.logical_and(rows_x.amin(dim=1) > low, rows_x.amax(dim=1) < high)
+    leavers = torch.logical_not(inside, out=inside).nonzero().squeeze(1)
+    if 4 * leavers.numel() > n_rows:  # leavers everywhere: the plain fold is cheaper
+        reflect_(x, v, low, high)
+        return
+    if leavers.numel():
+        x_out, v_out = rows_x[leavers], rows_v[leavers]
+        reflect_(x_out, v_out, low, high)
+        rows_x[leavers] = x_out
+        rows_v[leavers] = v_out
+    if body < flat_x.numel():
+        reflect_(flat_x[body:], flat_v[body:], low, high)
 
 
 class LangevinOptimizer(torch.optim.Optimizer):
@@ -169,8 +187,11 @@ class LangevinOptimizer(torch.optim.Optimizer):
     drawn at construction). The noise comes from one ``torch.Generator`` on the parameters'
     device, seeded from the global torch RNG unless given; its state is saved by
     ``state_dict()``. Each step draws all its noise in one call per dtype into a preallocated
-    flat buffer. ``foreach=None`` uses the ``torch._foreach_*`` kernels on CUDA and a plain loop
-    elsewhere; both give the same numbers.
+    flat buffer; with ``prefetch_noise`` (default: on CPU when another core is usable) large
+    draws for the next step run on a worker thread during the caller's force evaluation, with
+    the same stream (:class:`~tdlm_lightning.optim.noise.NoiseSource`). ``foreach=None`` uses
+    the ``torch._foreach_*`` kernels on CUDA and a plain loop elsewhere; both give the same
+    numbers.
     """
 
     def __init__(
@@ -185,15 +206,18 @@ class LangevinOptimizer(torch.optim.Optimizer):
         init_velocity: str = "maxwell",
         generator: torch.Generator | None = None,
         foreach: bool | None = None,
+        prefetch_noise: bool | None = None,
     ) -> None:
         if init_velocity not in INIT_VELOCITIES:
             raise ValueError(f"init_velocity must be one of {INIT_VELOCITIES}, got {init_velocity!r}")
         if foreach is not None and not isinstance(foreach, bool):
             raise ValueError(f"foreach must be None, True or False, got {foreach!r}")
+        if prefetch_noise is not None and not isinstance(prefetch_noise, bool):
+            raise ValueError(f"prefetch_noise must be None, True or False, got {prefetch_noise!r}")
         if generator is not None and not isinstance(generator, torch.Generator):
             raise ValueError(f"generator must be a torch.Generator or None, got {type(generator).__name__}")
         defaults = dict(dt=dt, temperature=temperature, friction=friction, mass=mass, bounds=bounds, scheme=scheme)
-        self._generator: torch.Generator | None = None
+        self._noise: NoiseSource | None = None
         self._device: torch.device | None = None
         super().__init__(params, defaults)
         if self._device is None:
@@ -203,10 +227,12 @@ class LangevinOptimizer(torch.optim.Optimizer):
             generator.manual_seed(int(torch.randint(0, 2**62, ()).item()))
         elif generator.device != self._device:
             raise ValueError(f"generator is on {generator.device}, the params on {self._device}")
-        self._generator = generator
+        if prefetch_noise is None:  # a worker thread pays off where another core is free
+            prefetch_noise = self._device.type == "cpu" and len(os.sched_getaffinity(0)) > 1
+        self._noise = NoiseSource(generator, self._device, prefetch=prefetch_noise)
+        self._noise_views: dict[tuple, list[Tensor]] = {}
         self._init_velocity = init_velocity
         self._foreach = self._device.type == "cuda" if foreach is None else foreach
-        self._noise: dict[torch.dtype, tuple[tuple[torch.Size, ...], Tensor, list[Tensor]]] = {}
         self._work: dict[Tensor, Workspace] = {}
         self._parsed: dict[tuple, tuple[_Hyper, float, float]] = {}
         # On CPU a min/max pass (and its free host sync) lets the reflection be skipped when no
@@ -217,9 +243,9 @@ class LangevinOptimizer(torch.optim.Optimizer):
 
     @property
     def generator(self) -> torch.Generator:
-        """The generator that draws all velocities and noise."""
-        assert self._generator is not None
-        return self._generator
+        """The generator that draws all velocities and noise (any draw ahead of time is undone)."""
+        assert self._noise is not None
+        return self._noise.generator
 
     def add_param_group(self, param_group: dict[str, Any]) -> None:
         """Validate and add a group; after construction its velocities are drawn at once."""
@@ -236,7 +262,7 @@ class LangevinOptimizer(torch.optim.Optimizer):
                 f"params must be floating point and all on one device ({self._device}; one generator), "
                 f"got {bad[0].dtype} on {bad[0].device}"
             )
-        if self._generator is not None:
+        if self._noise is not None:
             self._init_velocities(group)
 
     def _maxwell(self, p: Tensor, group: dict[str, Any]) -> Tensor:
@@ -286,23 +312,23 @@ class LangevinOptimizer(torch.optim.Optimizer):
             work = self._work[p] = reflect_workspace(p)
         return work
 
-    def _draw_noise(self, params: list[Tensor]) -> list[Tensor]:
-        """Standard normal noise shaped like ``params``: one draw per dtype into a cached buffer."""
+    def _draw_noise(self, params: list[Tensor]) -> tuple[list[Tensor], NoisePlan]:
+        """Standard normal noise shaped like ``params`` (one draw per dtype), and its plan."""
+        by_dtype = _by_dtype(params)
+        shapes = {dtype: [params[i].shape for i in idx] for dtype, idx in by_dtype.items()}
+        plan = plan_of(shapes)
+        buffers = self._noise.draw(plan)
         out: list[Tensor] = list(params)  # placeholders, each replaced by its noise view
-        for dtype, idx in _by_dtype(params).items():
-            shapes = tuple(params[i].shape for i in idx)
-            cached = self._noise.get(dtype)
-            if cached is None or cached[0] != shapes:
-                sizes = [math.prod(s) for s in shapes]
-                if cached is None or cached[1].numel() != sum(sizes):
-                    buf = torch.empty(sum(sizes), dtype=dtype, device=self._device)
-                else:
-                    buf = cached[1]
-                cached = self._noise[dtype] = (shapes, buf, [c.view(s) for c, s in zip(buf.split(sizes), shapes)])
-            cached[1].normal_(generator=self.generator)
-            for i, view in zip(idx, cached[2]):
+        for dtype, idx in by_dtype.items():
+            key = (dtype, tuple(shapes[dtype]), buffers[dtype].data_ptr())
+            views = self._noise_views.get(key)
+            if views is None:
+                self._noise_views.clear()
+                sizes = [math.prod(s) for s in shapes[dtype]]
+                views = self._noise_views[key] = [c.view(s) for c, s in zip(buffers[dtype].split(sizes), shapes[dtype])]
+            for i, view in zip(idx, views):
                 out[i] = view
-        return out
+        return out, plan
 
     @torch.no_grad()
     def step(self, closure: Callable[[], Any] | None = None) -> Any:
@@ -317,7 +343,9 @@ class LangevinOptimizer(torch.optim.Optimizer):
             if params:
                 plans.append((*self._plan(group), params, [self._velocity(p) for p in params]))
         # All the noise of this step in one draw (per dtype), consumed group by group in order.
-        noise = iter(self._draw_noise([p for _, _, std, params, _ in plans if std > 0 for p in params]))
+        noisy = [p for _, _, std, params, _ in plans if std > 0 for p in params]
+        all_noise, plan = self._draw_noise(noisy) if noisy else ([], ())
+        noise = iter(all_noise)
         for hyper, damping, std, params, velocities in plans:
             group_noise = [next(noise) for _ in params] if std > 0 else None
             for idx in _by_dtype(params).values():
@@ -330,6 +358,8 @@ class LangevinOptimizer(torch.optim.Optimizer):
                     [params[i].grad for i in idx],
                     None if group_noise is None else [group_noise[i] for i in idx],
                 )
+        if plan:
+            self._noise.consumed(plan)  # the next step's noise may be drawn from now on
         return loss
 
     def _update(
@@ -344,7 +374,6 @@ class LangevinOptimizer(torch.optim.Optimizer):
     ) -> None:
         """One step of ``hyper.scheme`` on tensors of one dtype."""
         foreach = self._foreach
-        works = [self._workspace(x) for x in xs] if hyper.bounds is not None else []
 
         def thermostat() -> None:
             if damping != 1.0:
@@ -356,11 +385,11 @@ class LangevinOptimizer(torch.optim.Optimizer):
             _add_(xs, vs, h, foreach)
             if hyper.bounds is not None:
                 low, high = hyper.bounds
-                for x, v, work in zip(xs, vs, works):
+                for x, v in zip(xs, vs):
                     if self._check_box and x.is_contiguous() and v.is_contiguous():
                         _reflect_outside_(x, v, low, high)
                     else:
-                        reflect_(x, v, low, high, work=work)
+                        reflect_(x, v, low, high, work=self._workspace(x))
 
         if hyper.scheme == "baoa":
             _add_(vs, grads, -hyper.dt / hyper.mass, foreach)
@@ -389,7 +418,7 @@ class LangevinOptimizer(torch.optim.Optimizer):
     def state_dict(self) -> dict[str, Any]:
         """The torch optimizer state plus the generator state, for an exact resume."""
         state = super().state_dict()
-        state["generator"] = self.generator.get_state()
+        state["generator"] = self._noise.get_state()
         return state
 
     def load_state_dict(self, state_dict: dict[str, Any]) -> None:
@@ -399,4 +428,4 @@ class LangevinOptimizer(torch.optim.Optimizer):
             raise ValueError("state_dict has no 'generator' entry: not saved by a LangevinOptimizer")
         generator_state = state_dict.pop("generator")
         super().load_state_dict(state_dict)
-        self.generator.set_state(generator_state)
+        self._noise.set_state(generator_state)

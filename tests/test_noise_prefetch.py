@@ -1,0 +1,86 @@
+"""Noise drawn ahead on a worker thread gives the same trajectory as noise drawn in the step."""
+
+from __future__ import annotations
+
+import io
+
+import pytest
+import torch
+
+from tdlm_lightning.optim import LangevinOptimizer, noise
+
+
+def _setup(prefetch: bool):
+    torch.manual_seed(0)
+    a = torch.nn.Parameter(torch.rand(40, 30, dtype=torch.float64) * 2 - 1)
+    b = torch.nn.Parameter(torch.rand(50, dtype=torch.float32) * 2 - 1)
+    opt = LangevinOptimizer([a, b], dt=0.1, temperature=0.5, friction=1.0, bounds=(-1.0, 1.0),
+                            prefetch_noise=prefetch)
+    return opt, [a, b]
+
+
+def _steps(opt, params, n: int) -> None:
+    for _ in range(n):
+        for p in opt.param_groups[-1]["params"]:
+            p.grad = None
+        for p in params:
+            p.grad = 3.0 * p.detach()
+        opt.step()
+
+
+def _finish_draw_ahead(opt: LangevinOptimizer) -> None:
+    if opt._noise._pending is not None:
+        opt._noise._pending[2].result()
+
+
+def _history(prefetch: bool) -> tuple[list[torch.Tensor], bool]:
+    """Everything a run sees while the generator is used around and between prefetched draws."""
+    opt, params = _setup(prefetch)
+    seen = []
+    _steps(opt, params, 3)
+    in_flight = opt._noise._pending is not None
+    _finish_draw_ahead(opt)  # so a state read too late really is one draw ahead
+    saved = io.BytesIO()
+    torch.save(opt.state_dict(), saved)  # taken while the next draw may be in flight
+    seen.append(torch.randn(4, generator=opt.generator, dtype=torch.float64))  # other use of the generator
+    opt.param_groups[0]["temperature"] = 0.2  # a scheduler changes a hyperparameter
+    _steps(opt, params, 2)
+    opt.resample_velocities()
+    _steps(opt, params, 2)
+    c = torch.nn.Parameter(torch.zeros(9, dtype=torch.float64))  # the plan changes: a rollback
+    opt.add_param_group({"params": [c]})
+    _steps(opt, params + [c], 3)
+    _finish_draw_ahead(opt)
+    _steps(opt, params, 2)  # c gets no gradient: fewer numbers drawn, the draw ahead is rolled back
+    seen += [p.detach().clone() for p in params + [c]] + [opt.state[p]["velocity"].clone() for p in params + [c]]
+
+    resumed, params2 = _setup(prefetch)  # resume from the mid-run checkpoint
+    with torch.no_grad():
+        _steps(resumed, params2, 3)  # reach the same positions as at the save
+    saved.seek(0)
+    resumed.load_state_dict(torch.load(saved, weights_only=True))
+    _steps(resumed, params2, 4)
+    seen += [p.detach().clone() for p in params2]
+    return seen, in_flight
+
+
+def test_prefetched_noise_gives_the_same_stream_through_resume_resampling_and_shape_changes(monkeypatch):
+    monkeypatch.setattr(noise, "PREFETCH_MIN_NUMEL", 0)  # the test tensors are small
+    plain, plain_in_flight = _history(prefetch=False)
+    ahead, ahead_in_flight = _history(prefetch=True)
+    assert not plain_in_flight and ahead_in_flight  # the worker really drew ahead
+    assert len(plain) == len(ahead)
+    for u, w in zip(plain, ahead):
+        assert u.dtype == w.dtype and torch.equal(u, w)
+
+
+def test_small_draws_are_not_prefetched():
+    opt, params = _setup(prefetch=True)
+    _steps(opt, params, 2)
+    assert opt._noise._pending is None  # 1250 numbers: a thread hand-off costs more than the draw
+
+
+def test_prefetch_noise_must_be_a_bool():
+    with pytest.raises(ValueError, match="prefetch_noise"):
+        LangevinOptimizer([torch.nn.Parameter(torch.zeros(2))], dt=0.1, temperature=1.0, friction=1.0,
+                          prefetch_noise="yes")
