@@ -41,8 +41,18 @@ class TdlmState(NamedTuple):
         return [self.J_in, *self.J_mid.unbind(0), self.J_out]
 
 
+CONSTANT_PIXEL_SHARE = 0.1
+"""Split off the images' constant pixels when at least this share of them is constant."""
+
+
 class ForceBuffers:
     """Preallocated gradients and per-layer temporaries for `analytic_forces` (no allocation per call).
+
+    They also hold the images split into their varying and constant pixels: a pixel with the
+    same value c_k in every training image (MNIST's border: ~40% of the 784 for 0s and 1s)
+    contributes c_k J_ik to every field and c_k sum_mu d_mu,i to dE/dJ_ik, so the first layer's
+    two GEMMs run over the varying pixels only, plus a matrix-vector product and an outer
+    product. The sums are the same, only their order differs.
 
     The gradients in `grads` are overwritten by every call that uses these buffers, so a caller
     that keeps the forces of an earlier state must copy them.
@@ -61,14 +71,45 @@ class ForceBuffers:
         self.norms = torch.empty(n_hidden + 1, R, **like)       # E_l, layer-major
         self.inverse = torch.empty(n_hidden + 1, R, **like)
         self.minus_one = torch.full((), -1.0, **like)
+        constant = (images == images[:1]).all(dim=0)
+        self.varying: Tensor | None = None  # indices of the varying pixels, when split
+        if constant.sum() >= CONSTANT_PIXEL_SHARE * images.shape[1]:
+            self.varying = (~constant).nonzero().squeeze(1)
+            self.images_varying = images[:, self.varying].contiguous()
+            self.constant_values = torch.where(constant, images[0], 0.0).to(**like)  # c_k, 0 where varying
+            self.j_varying = torch.empty(R * N, self.varying.numel(), **like)
+            self.grad_varying = torch.empty(R * N, self.varying.numel(), **like)
+            self.bias = torch.empty(R * N, **like)              # sum_k c_k J_ik
+            self.d_sum = torch.empty(R * N, **like)             # sum_mu d_mu,i
 
     @staticmethod
     def _key(state: TdlmState, images: Tensor, labels: Tensor) -> tuple:
-        return (*(t.shape for t in state), images.shape, labels.shape, state.S.dtype, state.S.device)
+        # The images' address and version: the constant-pixel split depends on their values.
+        return (*(t.shape for t in state), images.shape, labels.shape, state.S.dtype, state.S.device,
+                images.data_ptr(), images._version)
 
     def fits(self, state: TdlmState, images: Tensor, labels: Tensor) -> bool:
-        """Whether these buffers have the shapes, dtype and device of this problem."""
+        """Whether these buffers have the shapes, dtype and device of this problem (and its images)."""
         return self.key == self._key(state, images, labels)
+
+    def first_layer_fields(self, J_in: Tensor, images: Tensor) -> Tensor:
+        """S_0 J_1^T for all replicas, [M, R*N], written into `th_in`."""
+        J = J_in.reshape(-1, J_in.shape[-1])
+        if self.varying is None:
+            return torch.mm(images, J.T, out=self.th_in)
+        torch.mv(J, self.constant_values, out=self.bias)
+        torch.index_select(J, 1, self.varying, out=self.j_varying)
+        return torch.addmm(self.bias, self.images_varying, self.j_varying.T, out=self.th_in)
+
+    def first_layer_weight_gradient(self, d: Tensor, images: Tensor) -> None:
+        """d^T S_0, [R*N, N0], written into the dE/dJ_1 buffer; d is [M, R*N]."""
+        grad = self.grads.J_in.view(d.shape[1], -1)
+        if self.varying is None:
+            torch.mm(d.T, images, out=grad)
+            return
+        torch.sum(d, dim=0, out=self.d_sum)
+        torch.outer(self.d_sum, self.constant_values, out=grad)
+        grad.index_copy_(1, self.varying, torch.mm(d.T, self.images_varying, out=self.grad_varying))
 
 
 def layer_energies(state: TdlmState, images: Tensor, labels: Tensor) -> Tensor:
@@ -86,16 +127,17 @@ def analytic_forces(
     dE_l/dS_l = g,  dE_l/dS_{l-1} = d J_l,  dE_l/dJ_l = d^T S_{l-1}  with d = g (th^2 - 1).
     At E_l = 0 exactly the subgradient g = 0 is taken (a satisfied layer exerts no force, no NaN).
     With `out` every result except the (fresh) energies is written into its buffers; about 25
-    kernels per call, the first layer's product with the shared images one GEMM over replicas.
+    kernels per call, the first layer's product with the shared images one GEMM over replicas
+    (over the images' varying pixels only, see `ForceBuffers`).
     """
     if out is None or not out.fits(state, images, labels):
         out = ForceBuffers(state, images, labels)
     S, J_in, J_mid, J_out = state
     n_hidden, R, M, N = S.shape
     n_mid = J_mid.shape[0]
-    grad_S, grad_J_in, grad_J_mid, grad_J_out = out.grads
+    grad_S, _, grad_J_mid, grad_J_out = out.grads
     # The residuals r_1..r_{L-1} are built in place in grad_S, which they become after scaling.
-    th_in = torch.tanh_(torch.mm(images, J_in.reshape(R * N, -1).T, out=out.th_in)).view(M, R, N)
+    th_in = torch.tanh_(out.first_layer_fields(J_in, images)).view(M, R, N)
     torch.sub(S[0], th_in.transpose(0, 1), out=grad_S[0])
     x_mid = S[:-1].reshape(n_mid * R, M, N)
     j_mid = J_mid.reshape(n_mid * R, N, N)
@@ -119,7 +161,7 @@ def analytic_forces(
     # d = g (th^2 - 1), written over th; every d is formed before grad_S gains its down-terms.
     one = out.minus_one
     d_in = torch.addcmul(one, th_in, th_in, out=th_in).mul_(grad_S[0].transpose(0, 1))
-    torch.mm(d_in.view(M, R * N).T, images, out=grad_J_in.view(R * N, -1))
+    out.first_layer_weight_gradient(d_in.view(M, R * N), images)
     d_mid = torch.addcmul(one, th_mid, th_mid, out=th_mid).mul_(g_mid)
     torch.bmm(d_mid.transpose(1, 2), x_mid, out=grad_J_mid.view(n_mid * R, N, N))
     d_out = torch.addcmul(one, th_out, th_out, out=th_out).mul_(r_out)

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from tdlm_lightning.hamiltonian import TdlmState, analytic_forces, autograd_forces, layer_energies
+from tdlm_lightning.hamiltonian import ForceBuffers, TdlmState, analytic_forces, autograd_forces, layer_energies
 
 
 def numpy_energies(state: TdlmState, images, labels) -> np.ndarray:
@@ -42,6 +42,40 @@ def test_analytic_forces_agree_with_autograd_to_round_off(make_state, depth):
     for name, a, b in zip(TdlmState._fields, g_analytic, g_auto):
         assert a.shape == b.shape, name
         torch.testing.assert_close(a, b, rtol=1e-12, atol=1e-13, msg=name)
+
+
+def _with_constant_pixels(images: torch.Tensor, kind: str) -> torch.Tensor:
+    """Images whose pixels 0..5 are the same in every image (as MNIST's border is)."""
+    images = images.clone()
+    if kind == "0/1 pixels":
+        images = (images + 1) / 2
+    images[:, :3] = images.min()
+    images[:, 3:6] = images.max()
+    return images
+
+
+@pytest.mark.parametrize("kind", ["+/-1 pixels", "0/1 pixels"])
+def test_constant_pixels_are_split_off_with_the_same_forces(make_state, kind):
+    state, images, labels = make_state(depth=4, replicas=3, n_train=9, width=5, n_input=13, seed=4)
+    images = _with_constant_pixels(images, kind)
+    buffers = ForceBuffers(state, images, labels)
+    assert buffers.varying is not None and buffers.varying.tolist() == list(range(6, 13))
+    e_analytic, g_analytic = analytic_forces(state, images, labels, out=buffers)
+    e_auto, g_auto = autograd_forces(state, images, labels)
+    torch.testing.assert_close(e_analytic, e_auto, rtol=1e-13, atol=1e-13)
+    for name, a, b in zip(TdlmState._fields, g_analytic, g_auto):
+        torch.testing.assert_close(a, b, rtol=1e-12, atol=1e-13, msg=name)
+
+
+def test_force_buffers_do_not_fit_other_images_of_the_same_shape(make_state):
+    # The split depends on the pixel values, so new images (or the same ones changed in
+    # place) must not reuse buffers made for the old ones.
+    state, images, labels = make_state(depth=3, replicas=2, n_train=6, width=3, n_input=10, seed=5)
+    constant = _with_constant_pixels(images, "+/-1 pixels")
+    buffers = ForceBuffers(state, constant, labels)
+    assert buffers.fits(state, constant, labels) and not buffers.fits(state, images, labels)
+    constant[0, 0] = -constant[0, 0]
+    assert not buffers.fits(state, constant, labels)
 
 
 def test_zero_residual_layer_gives_zero_force_and_no_nan(make_state):

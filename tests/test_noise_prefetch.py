@@ -84,3 +84,27 @@ def test_prefetch_noise_must_be_a_bool():
     with pytest.raises(ValueError, match="prefetch_noise"):
         LangevinOptimizer([torch.nn.Parameter(torch.zeros(2))], dt=0.1, temperature=1.0, friction=1.0,
                           prefetch_noise="yes")
+
+
+@pytest.mark.filterwarnings("ignore::UserWarning")
+def test_a_run_with_noise_drawn_ahead_resumes_from_its_checkpoint_bit_for_bit(tiny_config, tmp_path, monkeypatch):
+    # The checkpoint at the end of the first leg is written while the next step's noise is in
+    # flight; the resumed leg must redraw exactly that noise. The plain run (tiny draws are not
+    # prefetched) is the reference.
+    from tdlm_lightning.run import build_run, execute
+
+    def run(name: str, t_max: float, *extra: str):
+        run = build_run(tiny_config(f"t_max={t_max}", "checkpoint.every_steps=0", *extra), tmp_path / name)
+        execute(run)
+        return run
+
+    plain = run("plain", 1.0)
+    monkeypatch.setattr(noise, "PREFETCH_MIN_NUMEL", 0)
+    first = run("ahead", 0.5)
+    assert first.trainer.optimizers[0]._noise._pending is not None  # saved with a draw in flight
+    resumed = run("ahead", 1.0, "ckpt_path=last")
+    assert resumed.machine.md_step == plain.machine.md_step == 100
+    for p, q in zip(plain.machine.state, resumed.machine.state):
+        assert torch.equal(p, q)
+    for p, q in zip(plain.trainer.optimizers[0].state.values(), resumed.trainer.optimizers[0].state.values()):
+        assert torch.equal(p["velocity"], q["velocity"])

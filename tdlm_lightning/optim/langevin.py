@@ -130,6 +130,16 @@ BOX_CHECK_ROW = 1024
 """Row length of the CPU box check: only rows holding a coordinate outside the box are folded."""
 
 
+def _damp_and_kick_(vs: list[Tensor], noise: list[Tensor], damping: float, foreach: bool) -> None:
+    """vs <- noise + damping * vs in one pass (the noise buffers are consumed)."""
+    if foreach:
+        torch._foreach_add_(noise, vs, alpha=damping)
+        torch._foreach_copy_(vs, noise)
+    else:
+        for v, n in zip(vs, noise):
+            torch.add(n, v, alpha=damping, out=v)
+
+
 def _reflect_outside_(x: Tensor, v: Tensor, low: float, high: float) -> None:
     """`reflect_` applied only where coordinates are not strictly inside (low, high), via host syncs.
 
@@ -312,20 +322,20 @@ class LangevinOptimizer(torch.optim.Optimizer):
             work = self._work[p] = reflect_workspace(p)
         return work
 
-    def _draw_noise(self, params: list[Tensor]) -> tuple[list[Tensor], NoisePlan]:
-        """Standard normal noise shaped like ``params`` (one draw per dtype), and its plan."""
+    def _draw_noise(self, params: list[Tensor], stds: list[float]) -> tuple[list[Tensor], NoisePlan]:
+        """Gaussian noise shaped like ``params`` with the given stds (one draw per dtype), and its plan."""
         by_dtype = _by_dtype(params)
-        shapes = {dtype: [params[i].shape for i in idx] for dtype, idx in by_dtype.items()}
-        plan = plan_of(shapes)
+        plan = plan_of([(params[i].dtype, params[i].numel(), stds[i]) for idx in by_dtype.values() for i in idx])
         buffers = self._noise.draw(plan)
         out: list[Tensor] = list(params)  # placeholders, each replaced by its noise view
         for dtype, idx in by_dtype.items():
-            key = (dtype, tuple(shapes[dtype]), buffers[dtype].data_ptr())
+            shapes = tuple(params[i].shape for i in idx)
+            key = (dtype, shapes, buffers[dtype].data_ptr())
             views = self._noise_views.get(key)
             if views is None:
                 self._noise_views.clear()
-                sizes = [math.prod(s) for s in shapes[dtype]]
-                views = self._noise_views[key] = [c.view(s) for c, s in zip(buffers[dtype].split(sizes), shapes[dtype])]
+                sizes = [math.prod(s) for s in shapes]
+                views = self._noise_views[key] = [c.view(s) for c, s in zip(buffers[dtype].split(sizes), shapes)]
             for i, view in zip(idx, views):
                 out[i] = view
         return out, plan
@@ -343,8 +353,8 @@ class LangevinOptimizer(torch.optim.Optimizer):
             if params:
                 plans.append((*self._plan(group), params, [self._velocity(p) for p in params]))
         # All the noise of this step in one draw (per dtype), consumed group by group in order.
-        noisy = [p for _, _, std, params, _ in plans if std > 0 for p in params]
-        all_noise, plan = self._draw_noise(noisy) if noisy else ([], ())
+        noisy = [(p, std) for _, _, std, params, _ in plans if std > 0 for p in params]
+        all_noise, plan = self._draw_noise(*map(list, zip(*noisy))) if noisy else ([], ())
         noise = iter(all_noise)
         for hyper, damping, std, params, velocities in plans:
             group_noise = [next(noise) for _ in params] if std > 0 else None
@@ -352,7 +362,6 @@ class LangevinOptimizer(torch.optim.Optimizer):
                 self._update(
                     hyper,
                     damping,
-                    std,
                     [params[i] for i in idx],
                     [velocities[i] for i in idx],
                     [params[i].grad for i in idx],
@@ -366,20 +375,19 @@ class LangevinOptimizer(torch.optim.Optimizer):
         self,
         hyper: _Hyper,
         damping: float,
-        std: float,
         xs: list[Tensor],
         vs: list[Tensor],
         grads: list[Tensor],
         noise: list[Tensor] | None,
     ) -> None:
-        """One step of ``hyper.scheme`` on tensors of one dtype."""
+        """One step of ``hyper.scheme`` on tensors of one dtype; ``noise`` is already scaled by its std."""
         foreach = self._foreach
 
         def thermostat() -> None:
-            if damping != 1.0:
-                _mul_(vs, damping, foreach)
             if noise is not None:
-                _add_(vs, noise, std, foreach)
+                _damp_and_kick_(vs, noise, damping, foreach)
+            elif damping != 1.0:
+                _mul_(vs, damping, foreach)
 
         def drift(h: float) -> None:
             _add_(xs, vs, h, foreach)

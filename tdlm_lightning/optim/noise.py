@@ -19,15 +19,19 @@ from torch import Tensor
 
 __all__ = ["NoisePlan", "NoiseSource", "plan_of"]
 
-NoisePlan = tuple[tuple[torch.dtype, int], ...]
-"""What one step draws: (dtype, number of values) per dtype, in drawing order."""
+NoisePlan = tuple[tuple[torch.dtype, tuple[tuple[int, float], ...]], ...]
+"""What one step draws: per dtype, in drawing order, its segments (number of values, std)."""
 
 PREFETCH_MIN_NUMEL = 1 << 18
 """Below this many numbers a draw (< ~1 ms) is not worth a thread hand-off (~0.1 ms)."""
 
 
 class NoiseSource:
-    """Standard normal noise from one generator into preallocated flat buffers (one per dtype).
+    """Gaussian noise from one generator into preallocated flat buffers (one per dtype).
+
+    Each buffer is drawn in one `normal_` call and holds its segments one after another, each
+    scaled by its std (inside the draw when the dtype's segments share one std), so that the
+    caller adds it without another pass.
 
     ``prefetch=True`` draws the next step's noise (same plan) on a worker thread as soon as the
     caller says the current buffers are consumed (`consumed`); only plans of at least
@@ -79,23 +83,30 @@ class NoiseSource:
         return buf
 
     def _fill(self, plan: NoisePlan) -> None:
-        for dtype, numel in plan:
-            self._buffers[dtype].normal_(generator=self._generator)
+        for dtype, segments in plan:
+            buf = self._buffers[dtype]
+            stds = {std for _, std in segments}
+            if len(stds) == 1:
+                buf.normal_(0.0, stds.pop(), generator=self._generator)
+                continue
+            buf.normal_(generator=self._generator)
+            for chunk, (_, std) in zip(buf.split([numel for numel, _ in segments]), segments):
+                chunk.mul_(std)
 
     def draw(self, plan: NoisePlan) -> dict[torch.dtype, Tensor]:
-        """Fresh standard normal noise for `plan`, one flat buffer per dtype (valid until `consumed`)."""
+        """Fresh noise for `plan`, one flat buffer per dtype (valid until `consumed`)."""
         waited = self._wait()
         if waited is not None and waited[0] != plan:
             self._generator.set_state(waited[1])  # drawn for other shapes: roll back, draw anew
             waited = None
-        buffers = {dtype: self._buffer(dtype, numel) for dtype, numel in plan}
+        buffers = {dtype: self._buffer(dtype, sum(n for n, _ in segments)) for dtype, segments in plan}
         if waited is None:
             self._fill(plan)
         return buffers
 
     def consumed(self, plan: NoisePlan) -> None:
         """The buffers of `plan` are no longer needed: start drawing the next ones if prefetching."""
-        if not self.prefetch or sum(numel for _, numel in plan) < PREFETCH_MIN_NUMEL:
+        if not self.prefetch or sum(n for _, segments in plan for n, _ in segments) < PREFETCH_MIN_NUMEL:
             return
         if self._executor is None:
             self._executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="langevin-noise")
@@ -107,6 +118,9 @@ class NoiseSource:
         return list(self._buffers.values())
 
 
-def plan_of(shapes_by_dtype: dict[torch.dtype, list[torch.Size]]) -> NoisePlan:
-    """The plan that draws one value per element of the given shapes."""
-    return tuple((dtype, sum(math.prod(s) for s in shapes)) for dtype, shapes in shapes_by_dtype.items())
+def plan_of(segments: list[tuple[torch.dtype, int, float]]) -> NoisePlan:
+    """The plan that draws (dtype, number of values, std) segments, grouped by dtype in order."""
+    by_dtype: dict[torch.dtype, list[tuple[int, float]]] = {}
+    for dtype, numel, std in segments:
+        by_dtype.setdefault(dtype, []).append((numel, std))
+    return tuple((dtype, tuple(entries)) for dtype, entries in by_dtype.items())
