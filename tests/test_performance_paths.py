@@ -44,38 +44,46 @@ def test_box_check_skip_is_bit_identical_to_the_sync_free_fold():
     assert x1.abs().max() < 1
 
 
+@pytest.mark.parametrize("chunk", [langevin.FOLD_CHUNK, 1000])
 @pytest.mark.parametrize(
     "case",
-    ["inside", "few rows", "leavers everywhere", "tail only", "nan", "small tensor", "far out"],
+    ["inside", "few rows", "leavers everywhere", "tail only", "nan", "small tensor", "far out", "on the wall"],
 )
-def test_row_wise_box_check_is_bit_identical_to_the_full_fold(case):
-    # _reflect_outside_ folds only the rows of BOX_CHECK_ROW elements that hold a leaver.
+def test_cpu_box_check_is_bit_identical_to_the_full_fold(case, chunk):
+    # _reflect_outside_ skips the fold when all is inside, folds only the rows of BOX_CHECK_ROW
+    # elements that hold a leaver, or folds everything in chunks with the one-bounce fold.
     g = torch.Generator().manual_seed(3)
-    n = 50 * langevin.BOX_CHECK_ROW + 37 if case != "small tensor" else 100
+    row = langevin.BOX_CHECK_ROW
+    n = (langevin.BOX_CHECK_MIN_ROWS + 6) * row + 37 if case != "small tensor" else 3000
     x = torch.rand(n, generator=g) * 1.8 - 0.9
     v = torch.randn(n, generator=g)
     where = {
         "inside": [],
-        "few rows": [5, 6, 3 * langevin.BOX_CHECK_ROW + 1, 40 * langevin.BOX_CHECK_ROW],
+        "few rows": [5, 6, 3 * row + 1, 40 * row],
         "leavers everywhere": list(range(0, n, 97)),
         "tail only": [n - 3],
-        "nan": [7, 2 * langevin.BOX_CHECK_ROW],
-        "small tensor": [0, 99],
+        "nan": [7, 2 * row],
+        "small tensor": [0, 2999],
         "far out": [11, 12],
+        "on the wall": [13, 5 * row],
     }[case]
     for k, i in enumerate(where):
-        x[i] = (1.0 + 1e-3 * (k + 1)) * (-1) ** k
+        x[i] = (1.0 + 0.3 * (k % 5 + 1)) * (-1) ** k  # one bounce each
     if case == "nan":
         x[where[0]] = math.nan
     if case == "far out":
         x[where] = torch.tensor([5.5, -6.5])  # three bounces each: v flips
+    if case == "on the wall":
+        x[where] = torch.tensor([1.0, -1.0])  # moved inside by round-off, v kept
     x_fast, v_fast, x_full, v_full = x.clone(), v.clone(), x.clone(), v.clone()
-    langevin._reflect_outside_(x_fast, v_fast, -1.0, 1.0)
+    langevin._reflect_outside_(x_fast, v_fast, -1.0, 1.0, (torch.empty(chunk), torch.empty(chunk)))
     reflect_(x_full, v_full, -1.0, 1.0)
     assert torch.equal(x_fast.nan_to_num(5.0), x_full.nan_to_num(5.0))
     assert torch.equal(v_fast.nan_to_num(5.0), v_full.nan_to_num(5.0))
     finite = x_full.isfinite()
-    assert (x_full[finite].abs() < 1).all() and int((v_full != v).sum()) == len(where) - (case == "nan")
+    assert (x_full[finite].abs() < 1).all()
+    flipped = 0 if case == "on the wall" else len(where) - (case == "nan")
+    assert int((v_full != v).sum()) == flipped
 
 
 def test_integrate_allocates_nothing_that_persists_per_step():

@@ -18,7 +18,7 @@ import torch
 from torch import Tensor
 
 from tdlm_lightning.optim.noise import NoisePlan, NoiseSource, plan_of
-from tdlm_lightning.optim.walls import Workspace, reflect_, reflect_workspace
+from tdlm_lightning.optim.walls import Workspace, reflect_, reflect_once_, reflect_workspace
 
 __all__ = ["LangevinOptimizer"]
 
@@ -126,10 +126,6 @@ def _mul_(xs: list[Tensor], c: float, foreach: bool) -> None:
             x.mul_(c)
 
 
-BOX_CHECK_ROW = 1024
-"""Row length of the CPU box check: only rows holding a coordinate outside the box are folded."""
-
-
 def _damp_and_kick_(vs: list[Tensor], noise: list[Tensor], damping: float, foreach: bool) -> None:
     """vs <- noise + damping * vs in one pass (the noise buffers are consumed)."""
     if foreach:
@@ -140,37 +136,55 @@ def _damp_and_kick_(vs: list[Tensor], noise: list[Tensor], damping: float, forea
             torch.add(n, v, alpha=damping, out=v)
 
 
-def _reflect_outside_(x: Tensor, v: Tensor, low: float, high: float) -> None:
+BOX_CHECK_ROW = 1024
+"""Row length of the CPU box check on large tensors: rows holding no leaver are not folded."""
+BOX_CHECK_MIN_ROWS = 64
+FOLD_CHUNK = 1 << 16
+"""Elements folded per pass on CPU: the scratch of `reflect_once_` stays small (and in cache)."""
+
+
+def _reflect_outside_(x: Tensor, v: Tensor, low: float, high: float, scratch: tuple[Tensor, Tensor]) -> None:
     """`reflect_` applied only where coordinates are not strictly inside (low, high), via host syncs.
 
-    Bit-identical to `reflect_` on the whole tensor (which leaves interior elements unchanged):
-    one min/max pass when nothing left the box; otherwise per-row minima and maxima (rows of
-    `BOX_CHECK_ROW` elements) find the rows holding a leaver, and only those rows are folded.
-    A NaN fails every comparison, so its row is folded too, as `reflect_` would. For CPU, where
-    a sync costs nothing and a dozen full-size kernels cost a lot.
+    Bit-identical to `reflect_` on the whole tensor (which leaves interior elements unchanged).
+    One min/max pass when nothing left the box. Otherwise, when no coordinate overshoots by a
+    box width or more (the rule at MD step sizes), `reflect_once_` folds the tensor chunk by
+    chunk with ``scratch`` (two flat buffers of at least `FOLD_CHUNK` or x.numel() elements);
+    on a large tensor with leavers in only a few rows of `BOX_CHECK_ROW` elements, only those
+    rows are folded. A NaN fails every comparison and takes the plain `reflect_`, as on CUDA.
+    For CPU, where a sync costs nothing and a full-size kernel costs a lot.
     """
-    x_min, x_max = torch.aminmax(x)
-    if low < x_min.item() and x_max.item() < high:
+    x_min, x_max = (t.item() for t in torch.aminmax(x))
+    if low < x_min and x_max < high:
+        return
+    width = high - low
+    if not (low - width < x_min and x_max < high + width):  # a second bounce, or a NaN
+        reflect_(x, v, low, high)
         return
     flat_x, flat_v = x.view(-1), v.view(-1)
     n_rows = flat_x.numel() // BOX_CHECK_ROW
-    body = n_rows * BOX_CHECK_ROW
-    if n_rows < 4:
-        reflect_(x, v, low, high)
-        return
-    rows_x, rows_v = flat_x[:body].view(n_rows, BOX_CHECK_ROW), flat_v[:body].view(n_rows, BOX_CHECK_ROW)
-    inside = torch.logical_and(rows_x.amin(dim=1) > low, rows_x.amax(dim=1) < high)
-    leavers = torch.logical_not(inside, out=inside).nonzero().squeeze(1)
-    if 4 * leavers.numel() > n_rows:  # leavers everywhere: the plain fold is cheaper
-        reflect_(x, v, low, high)
-        return
-    if leavers.numel():
-        x_out, v_out = rows_x[leavers], rows_v[leavers]
-        reflect_(x_out, v_out, low, high)
-        rows_x[leavers] = x_out
-        rows_v[leavers] = v_out
-    if body < flat_x.numel():
-        reflect_(flat_x[body:], flat_v[body:], low, high)
+    if n_rows >= BOX_CHECK_MIN_ROWS:
+        body = n_rows * BOX_CHECK_ROW
+        rows_x, rows_v = flat_x[:body].view(n_rows, BOX_CHECK_ROW), flat_v[:body].view(n_rows, BOX_CHECK_ROW)
+        inside = torch.logical_and(rows_x.amin(dim=1) > low, rows_x.amax(dim=1) < high)
+        leavers = torch.logical_not(inside, out=inside).nonzero().squeeze(1)
+        if 8 * leavers.numel() <= n_rows:  # a few rows: fold those (and the tail)
+            x_out, v_out = rows_x[leavers], rows_v[leavers]
+            _fold_chunks(x_out.view(-1), v_out.view(-1), low, high, scratch)
+            rows_x[leavers] = x_out
+            rows_v[leavers] = v_out
+            _fold_chunks(flat_x[body:], flat_v[body:], low, high, scratch)
+            return
+    _fold_chunks(flat_x, flat_v, low, high, scratch)
+
+
+def _fold_chunks(x: Tensor, v: Tensor, low: float, high: float, scratch: tuple[Tensor, Tensor]) -> None:
+    """`reflect_once_` over flat x, v in chunks of the scratch buffers' size."""
+    chunk = scratch[0].numel()
+    for start in range(0, x.numel(), chunk):
+        xc, vc = x[start : start + chunk], v[start : start + chunk]
+        n = xc.numel()
+        reflect_once_(xc, vc, low, high, scratch[0][:n], scratch[1][:n])
 
 
 class LangevinOptimizer(torch.optim.Optimizer):
@@ -244,6 +258,7 @@ class LangevinOptimizer(torch.optim.Optimizer):
         self._init_velocity = init_velocity
         self._foreach = self._device.type == "cuda" if foreach is None else foreach
         self._work: dict[Tensor, Workspace] = {}
+        self._scratch: dict[torch.dtype, tuple[Tensor, Tensor]] = {}
         self._parsed: dict[tuple, tuple[_Hyper, float, float]] = {}
         # On CPU a min/max pass (and its free host sync) lets the reflection be skipped when no
         # coordinate left the box; on an accelerator the branch-free fold runs unconditionally.
@@ -315,6 +330,14 @@ class LangevinOptimizer(torch.optim.Optimizer):
             if key is not None:
                 self._parsed[key] = plan
         return plan
+
+    def _fold_scratch(self, x: Tensor) -> tuple[Tensor, Tensor]:
+        """Two flat scratch buffers for folding x on CPU, shared by all parameters of its dtype."""
+        need = min(x.numel(), FOLD_CHUNK)
+        scratch = self._scratch.get(x.dtype)
+        if scratch is None or scratch[0].numel() < need:
+            scratch = self._scratch[x.dtype] = (torch.empty(need, dtype=x.dtype), torch.empty(need, dtype=x.dtype))
+        return scratch
 
     def _workspace(self, p: Tensor) -> Workspace:
         work = self._work.get(p)
@@ -395,7 +418,7 @@ class LangevinOptimizer(torch.optim.Optimizer):
                 low, high = hyper.bounds
                 for x, v in zip(xs, vs):
                     if self._check_box and x.is_contiguous() and v.is_contiguous():
-                        _reflect_outside_(x, v, low, high)
+                        _reflect_outside_(x, v, low, high, self._fold_scratch(x))
                     else:
                         reflect_(x, v, low, high, work=self._workspace(x))
 

@@ -13,7 +13,7 @@ from functools import lru_cache
 
 import torch
 
-__all__ = ["reflect_", "reflect_workspace"]
+__all__ = ["reflect_", "reflect_once_", "reflect_workspace"]
 
 Workspace = tuple[torch.Tensor, torch.Tensor, torch.Tensor]
 
@@ -65,5 +65,22 @@ def reflect_(
     # A fold that rounds exactly onto (or just beyond) a wall, or a particle that landed on it,
     # is moved to the nearest representable interior value, so positions stay in the OPEN
     # interval. This moves values by round-off only and leaves interior values alone.
+    lo_in, hi_in = _interior(low, high, x.dtype)
+    x.clamp_(lo_in, hi_in)
+
+
+def reflect_once_(x: torch.Tensor, v: torch.Tensor, low: float, high: float, wall: torch.Tensor,
+                  flip: torch.Tensor) -> None:
+    """`reflect_` for coordinates that overshoot a wall by less than the box width (one bounce).
+
+    Five kernels instead of a dozen, with the same numbers: the mirror image 2 wall - x
+    (`lerp_` with weight 2 rounds once, as `reflect_` does) and v flipped where x was outside.
+    The caller guarantees the precondition (low - w < x < high + w); ``wall`` and ``flip`` are
+    scratch buffers shaped like ``x``.
+    """
+    torch.clamp(x, low, high, out=wall)
+    torch.ne(x, wall, out=flip)  # 1.0 outside the box, 0.0 inside (or on a wall)
+    x.lerp_(wall, 2.0)           # x + 2 (wall - x): unchanged inside
+    v.addcmul_(v, flip, value=-2.0)
     lo_in, hi_in = _interior(low, high, x.dtype)
     x.clamp_(lo_in, hi_in)
