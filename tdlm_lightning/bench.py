@@ -265,10 +265,12 @@ def report_memory(held: dict[str, int], replicas: int, dof_bytes: int, layer_byt
     per = {kind: n / replicas for kind, n in held.items()}
     target = per["state"] + per["velocity"] + per["force"]
     extra = {kind: n for kind, n in per.items() if kind not in ("state", "velocity", "force") and n}
-    print(f"memory held by the MD loop per replica: {sum(per.values()) / 1e6:.3f} MB = {sum(per.values()) / target:.2f} x "
-          f"state+velocity+force ({target / 1e6:.3f} MB = {target / dof_bytes:.2f} numbers per degree of freedom)")
+    total = sum(per.values())
+    print(f"memory held by the MD loop per replica: {total / 1e6:.3f} MB = {total / target:.2f} x state+velocity+force "
+          f"({target / 1e6:.3f} MB = {target / dof_bytes:.2f} numbers per degree of freedom)")
     for kind, n in extra.items():
-        print(f"  + {kind:18s} {n / 1e6:8.3f} MB = {n / dof_bytes:.2f} x the state = {n / layer_bytes:.1f} hidden layers")
+        print(f"  + {kind:18s} {n / 1e6:8.3f} MB = {n / dof_bytes:.2f} x the state "
+              f"= {n / layer_bytes:.1f} hidden layers")
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
@@ -330,8 +332,10 @@ def main(argv: list[str] | None = None) -> dict[str, float]:
     flops = matmul_flops(args.M, args.N, args.L, R, n_input=pixels)
     mm = bench_matmul(machine, max(args.steps // 4, 5))
     results["gflops"], results["matmul_gflops"] = flops / b / 1e9, flops / mm / 1e9
+    all_pixels = matmul_flops(args.M, args.N, args.L, R)
     print(f"achieved {results['gflops']:.1f} GFLOP/s in (b) vs {results['matmul_gflops']:.1f} GFLOP/s for the same "
-          f"matrix products alone ({flops / 1e6:.1f} MFLOP per step; {matmul_flops(args.M, args.N, args.L, R) / 1e6:.1f} with all 784 pixels): {results['gflops'] / results['matmul_gflops']:.0%}")
+          f"matrix products alone ({flops / 1e6:.1f} MFLOP per step; {all_pixels / 1e6:.1f} with all 784 pixels): "
+          f"{results['gflops'] / results['matmul_gflops']:.0%}")
     report_memory(held, R, n_dof * elsize, args.M * args.N * elsize)
     results["bytes_per_replica"] = sum(held.values()) / R
     if machine.S.device.type == "cuda":

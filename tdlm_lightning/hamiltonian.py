@@ -23,6 +23,8 @@ from typing import NamedTuple
 import torch
 from torch import Tensor
 
+from tdlm_lightning.optim.packing import packed_empty_like
+
 
 class TdlmState(NamedTuple):
     """The free variables of a TDLM, packed layer-major (see module docstring)."""
@@ -63,7 +65,7 @@ class ForceBuffers:
         n_hidden, R, M, N = S.shape
         like = dict(dtype=S.dtype, device=S.device)
         self.key = self._key(state, images, labels)
-        self.grads = TdlmState(*(torch.empty_like(t, memory_format=torch.contiguous_format) for t in state))
+        self.grads = TdlmState(*packed_empty_like(list(state)))  # back to back, as the machine packs its state
         self.th_in = torch.empty(M, R * N, **like)             # tanh fields of layer 1, [M, R, N] flat
         self.th_mid = torch.empty(J_mid.shape[0] * R, M, N, **like)
         self.th_out = torch.empty(R, M, labels.shape[1], **like)

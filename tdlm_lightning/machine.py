@@ -24,6 +24,7 @@ from tdlm_lightning import faults
 from tdlm_lightning.feedforward import accuracy
 from tdlm_lightning.hamiltonian import FORCE_PATHS, ForceBuffers, TdlmState
 from tdlm_lightning.optim import LangevinOptimizer
+from tdlm_lightning.optim.packing import pack, span
 
 DTYPES = {"float32": torch.float32, "float64": torch.float64}
 # Replica dimension of each state tensor (S and J_mid are layer-major).
@@ -92,11 +93,26 @@ class ThermalMachine(L.LightningModule):
         self.J_in = uniform(R, N, n_input)
         self.J_mid = uniform(depth - 2, R, N, N)
         self.J_out = uniform(R, n_output, N)
+        self._pack_state()
         self.register_buffer("initial_energy", torch.full((R, depth), math.nan, dtype=real))
         for name in ("images", "labels", "test_images", "test_labels"):
             self.register_buffer(name, None, persistent=False)
 
     # ----------------------------------------------------------------- state and boundaries
+    def _pack_state(self) -> None:
+        """Lay S, J_in, J_mid, J_out back to back in one buffer (values kept), so the optimizer
+        updates them with one kernel per operation (`optim.packing`)."""
+        params = [self.S, self.J_in, self.J_mid, self.J_out]
+        if span([p.data for p in params]) is None:
+            for p, view in zip(params, pack([p.data for p in params])):
+                p.data = view
+
+    def _apply(self, fn: Any, recurse: bool = True) -> ThermalMachine:
+        """Module conversions (`.to(device)`, `.double()`) move each tensor alone: pack them again."""
+        module = super()._apply(fn, recurse)
+        self._pack_state()
+        return module
+
     @property
     def state(self) -> TdlmState:
         return TdlmState(self.S, self.J_in, self.J_mid, self.J_out)
@@ -245,6 +261,7 @@ class ThermalMachine(L.LightningModule):
             p = getattr(self, name)
             p.data = p.data.repeat_interleave(n_replicas, dim=dim)
             p.grad = None
+        self._pack_state()
         self.initial_energy = self.initial_energy.repeat_interleave(n_replicas, dim=0)
         self.n_replicas = n_replicas
         self.invalidate_forces()

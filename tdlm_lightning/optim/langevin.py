@@ -18,6 +18,7 @@ import torch
 from torch import Tensor
 
 from tdlm_lightning.optim.noise import NoisePlan, NoiseSource, plan_of
+from tdlm_lightning.optim.packing import FlatSpans, pack
 from tdlm_lightning.optim.walls import Workspace, reflect_, reflect_once_, reflect_workspace
 
 __all__ = ["LangevinOptimizer"]
@@ -259,6 +260,7 @@ class LangevinOptimizer(torch.optim.Optimizer):
         self._foreach = self._device.type == "cuda" if foreach is None else foreach
         self._work: dict[Tensor, Workspace] = {}
         self._scratch: dict[torch.dtype, tuple[Tensor, Tensor]] = {}
+        self._spans = FlatSpans()
         self._parsed: dict[tuple, tuple[_Hyper, float, float]] = {}
         # On CPU a min/max pass (and its free host sync) lets the reflection be skipped when no
         # coordinate left the box; on an accelerator the branch-free fold runs unconditionally.
@@ -302,6 +304,14 @@ class LangevinOptimizer(torch.optim.Optimizer):
                     self.state[p]["velocity"] = self._maxwell(p, group)
                 else:
                     self.state[p]["velocity"] = torch.zeros(p.shape, dtype=p.dtype, device=p.device)
+        self._pack_velocities(group)
+
+    def _pack_velocities(self, group: dict[str, Any]) -> None:
+        """Lay a group's velocities back to back (per dtype), so packed parameters get one-kernel updates."""
+        params = group["params"]
+        for idx in _by_dtype(params).values():
+            for i, v in zip(idx, pack([self.state[params[i]]["velocity"] for i in idx])):
+                self.state[params[i]]["velocity"] = v
 
     @torch.no_grad()
     def resample_velocities(self) -> None:
@@ -310,6 +320,7 @@ class LangevinOptimizer(torch.optim.Optimizer):
         for group in self.param_groups:
             for p in group["params"]:
                 self.state[p]["velocity"] = self._maxwell(p, group)
+            self._pack_velocities(group)
 
     def _velocity(self, p: Tensor) -> Tensor:
         v = self.state[p]["velocity"]
@@ -382,17 +393,30 @@ class LangevinOptimizer(torch.optim.Optimizer):
         for hyper, damping, std, params, velocities in plans:
             group_noise = [next(noise) for _ in params] if std > 0 else None
             for idx in _by_dtype(params).values():
-                self._update(
-                    hyper,
-                    damping,
+                self._update(hyper, damping, *self._flat_or_lists(
                     [params[i] for i in idx],
                     [velocities[i] for i in idx],
                     [params[i].grad for i in idx],
                     None if group_noise is None else [group_noise[i] for i in idx],
-                )
+                ))
         if plan:
             self._noise.consumed(plan)  # the next step's noise may be drawn from now on
         return loss
+
+    def _flat_or_lists(
+        self, xs: list[Tensor], vs: list[Tensor], grads: list[Tensor], noise: list[Tensor] | None
+    ) -> tuple[list[Tensor], list[Tensor], list[Tensor], list[Tensor] | None]:
+        """One flat span each when positions, velocities, gradients and noise are all packed in order.
+
+        The update is elementwise, so the span gives the numbers of the per-tensor loop with a
+        quarter (for four tensors) of the kernels; otherwise the lists are returned unchanged.
+        """
+        if len(xs) == 1:
+            return xs, vs, grads, noise
+        spans = [self._spans(ts) for ts in (xs, vs, grads, *([noise] if noise is not None else []))]
+        if any(span is None for span in spans):
+            return xs, vs, grads, noise
+        return [spans[0]], [spans[1]], [spans[2]], [spans[3]] if noise is not None else None
 
     def _update(
         self,
@@ -459,4 +483,6 @@ class LangevinOptimizer(torch.optim.Optimizer):
             raise ValueError("state_dict has no 'generator' entry: not saved by a LangevinOptimizer")
         generator_state = state_dict.pop("generator")
         super().load_state_dict(state_dict)
+        for group in self.param_groups:
+            self._pack_velocities(group)
         self._noise.set_state(generator_state)
