@@ -229,15 +229,16 @@ class _ChunkTimer(L.Callback):
 
     def on_train_start(self, trainer: L.Trainer, pl_module: ThermalMachine) -> None:
         self.start, self.first_step = time.perf_counter(), pl_module.md_step
-        self.end, self.last_step = self.start, self.first_step
+        self.end, self.last_step, self.chunks = self.start, self.first_step, 0
 
     def on_train_batch_end(self, trainer: L.Trainer, pl_module: ThermalMachine, *args: Any) -> None:
         _sync(pl_module.S.device)
-        self.end, self.last_step = time.perf_counter(), pl_module.md_step
+        self.end, self.last_step, self.chunks = time.perf_counter(), pl_module.md_step, self.chunks + 1
 
 
-def bench_train_path(args: argparse.Namespace, steps: int) -> float:
-    """Seconds per MD step of build_run/execute with a composed config (1 measurement per decade)."""
+def bench_train_path(args: argparse.Namespace, steps: int) -> tuple[float, int]:
+    """Seconds per MD step of build_run/execute with a composed config (1 measurement per decade),
+    and the number of chunks (each ends in a measurement)."""
     from hydra import compose, initialize_config_dir
 
     from tdlm_lightning.run import build_run, execute
@@ -256,7 +257,7 @@ def bench_train_path(args: argparse.Namespace, steps: int) -> float:
         timer = _ChunkTimer()
         run.trainer.callbacks.append(timer)
         execute(run)
-    return (timer.end - timer.start) / max(timer.last_step - timer.first_step, 1)
+    return (timer.end - timer.start) / max(timer.last_step - timer.first_step, 1), timer.chunks
 
 
 # ------------------------------------------------------------------------------- report
@@ -284,7 +285,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--images", choices=("mnist", "random"), default="mnist",
                         help="embedded MNIST 0/1 repeated to M (constant border pixels) or random +/-1 pixels")
     parser.add_argument("--steps", type=int, default=200, help="MD steps timed for (b), best of 3")
-    parser.add_argument("--train-steps", type=int, default=1000,
+    parser.add_argument("--train-steps", type=int, default=2000,
                         help="MD steps of the (c) run (its measurements at 0, 1, 10, 100, ... cost a fixed time)")
     parser.add_argument("--naive-steps", type=int, default=10, help="MD steps timed for (a)")
     parser.add_argument("--threads", type=int, default=None, help="torch intra-op threads (default: torch's)")
@@ -319,7 +320,7 @@ def main(argv: list[str] | None = None) -> dict[str, float]:
     if "a" not in skip:
         results["a"] = bench_naive(make_machine(args), args.naive_steps)
     if "c" not in skip:
-        results["c"] = bench_train_path(args, args.train_steps)
+        results["c"], chunks = bench_train_path(args, args.train_steps)
     labels = {"a": "(a) naive autograd loop", "b": "(b) integrator, no Lightning", "c": "(c) train.py path"}
     for key in "abc":
         if key in results:
@@ -328,7 +329,10 @@ def main(argv: list[str] | None = None) -> dict[str, float]:
     if "a" in results:
         print(f"(b)/(a) = {results['a'] / b:.1f}x")
     if "c" in results:
-        print(f"(c)/(b) = {b / results['c']:.3f}")
+        per_chunk = (results["c"] - b) * args.train_steps / chunks
+        cost = (f"Lightning and the observers add {per_chunk * 1e3:.1f} ms per measurement" if per_chunk > 0
+                else "the difference is within timing noise")
+        print(f"(c)/(b) = {b / results['c']:.3f} over {args.train_steps} steps with {chunks} measurements: {cost}")
     flops = matmul_flops(args.M, args.N, args.L, R, n_input=pixels)
     mm = bench_matmul(machine, max(args.steps // 4, 5))
     results["gflops"], results["matmul_gflops"] = flops / b / 1e9, flops / mm / 1e9

@@ -75,6 +75,7 @@ class ThermalMachine(L.LightningModule):
         self.automatic_optimization = False
         self.total_steps = md_steps(t_max, dt, "t_max")
         self.md_step = 0
+        self.resumed_at_step = 0  # the checkpoint's MD step when resumed
         self.n_samples = n_samples
         self.n_replicas = 1
         self.interrupt_requested = False  # set by a signal handler: stop at the next MD step
@@ -277,7 +278,7 @@ class ThermalMachine(L.LightningModule):
             raise ValueError(f"the checkpoint was made with other settings ({detail}); only t_max may change "
                              "when resuming")
         meta = checkpoint["tdlm"]
-        self.md_step = meta["md_step"]
+        self.md_step = self.resumed_at_step = meta["md_step"]
         if meta["n_replicas"] != self.n_replicas:
             # Grow to the checkpoint's replica layout before its tensors are copied in.
             self.spawn_replicas(meta["n_replicas"])

@@ -164,7 +164,9 @@ def execute(run: Run) -> dict[str, Any]:
         "md_steps": run.machine.md_step,
         "time": run.machine.time,
         "wall_seconds": seconds,
-        "steps_per_second": run.machine.md_step / seconds if seconds > 0 else float("nan"),
+        # Steps integrated by this process: a resumed run started at the checkpoint's step.
+        "steps_per_second": (run.machine.md_step - run.machine.resumed_at_step) / seconds if seconds > 0
+        else float("nan"),
         **summarize_run(run.recorder.table.frame(), run.cfg.machine.depth,
                         rep.t_w if rep.n_replicas > 1 else None, run.run_dir),
     }

@@ -104,6 +104,7 @@ def test_a_run_with_noise_drawn_ahead_resumes_from_its_checkpoint_bit_for_bit(ti
     assert first.trainer.optimizers[0]._noise._pending is not None  # saved with a draw in flight
     resumed = run("ahead", 1.0, "ckpt_path=last")
     assert resumed.machine.md_step == plain.machine.md_step == 100
+    assert resumed.machine.resumed_at_step == 50 and plain.machine.resumed_at_step == 0  # for steps/s
     for p, q in zip(plain.machine.state, resumed.machine.state):
         assert torch.equal(p, q)
     for p, q in zip(plain.trainer.optimizers[0].state.values(), resumed.trainer.optimizers[0].state.values()):

@@ -137,9 +137,9 @@ def _damp_and_kick_(vs: list[Tensor], noise: list[Tensor], damping: float, forea
             torch.add(n, v, alpha=damping, out=v)
 
 
-BOX_CHECK_ROW = 1024
-"""Row length of the CPU box check on large tensors: rows holding no leaver are not folded."""
-BOX_CHECK_MIN_ROWS = 64
+BOX_CHECK_ROW = 128
+"""Row length of the CPU box check on large tensors: only rows holding a leaver are folded."""
+BOX_CHECK_MIN_ROWS = 512
 FOLD_CHUNK = 1 << 16
 """Elements folded per pass on CPU: the scratch of `reflect_once_` stays small (and in cache)."""
 
@@ -148,35 +148,48 @@ def _reflect_outside_(x: Tensor, v: Tensor, low: float, high: float, scratch: tu
     """`reflect_` applied only where coordinates are not strictly inside (low, high), via host syncs.
 
     Bit-identical to `reflect_` on the whole tensor (which leaves interior elements unchanged).
-    One min/max pass when nothing left the box. Otherwise, when no coordinate overshoots by a
-    box width or more (the rule at MD step sizes), `reflect_once_` folds the tensor chunk by
-    chunk with ``scratch`` (two flat buffers of at least `FOLD_CHUNK` or x.numel() elements);
-    on a large tensor with leavers in only a few rows of `BOX_CHECK_ROW` elements, only those
-    rows are folded. A NaN fails every comparison and takes the plain `reflect_`, as on CUDA.
-    For CPU, where a sync costs nothing and a full-size kernel costs a lot.
+    Minima and maxima (per row of `BOX_CHECK_ROW` elements on a large tensor) tell whether
+    anything left the box and whether anything overshot by a box width or more. In the usual
+    case (leavers, all within one width) `reflect_once_` folds, in chunks with ``scratch`` (two
+    flat buffers of at least min(`FOLD_CHUNK`, x.numel()) elements), only the rows holding a
+    leaver, or everything when those are many. Overshoots of a width or more, and NaNs (which
+    fail every comparison), take the plain `reflect_`, as on CUDA. For CPU, where a sync costs
+    nothing and a full-size kernel costs a lot.
     """
-    x_min, x_max = (t.item() for t in torch.aminmax(x))
+    flat_x, flat_v = x.view(-1), v.view(-1)
+    n_rows = flat_x.numel() // BOX_CHECK_ROW
+    width = high - low
+    if n_rows < BOX_CHECK_MIN_ROWS:
+        x_min, x_max = (t.item() for t in torch.aminmax(flat_x))
+        if low < x_min and x_max < high:
+            return
+        if low - width < x_min and x_max < high + width:
+            _fold_chunks(flat_x, flat_v, low, high, scratch)
+        else:
+            reflect_(x, v, low, high)
+        return
+    body = n_rows * BOX_CHECK_ROW
+    rows_x, rows_v = flat_x[:body].view(n_rows, BOX_CHECK_ROW), flat_v[:body].view(n_rows, BOX_CHECK_ROW)
+    row_min, row_max = rows_x.amin(dim=1), rows_x.amax(dim=1)
+    tail_x, tail_v = flat_x[body:], flat_v[body:]
+    x_min, x_max = row_min.min().item(), row_max.max().item()
+    if tail_x.numel():
+        x_min, x_max = min(x_min, tail_x.min().item()), max(x_max, tail_x.max().item())
     if low < x_min and x_max < high:
         return
-    width = high - low
     if not (low - width < x_min and x_max < high + width):  # a second bounce, or a NaN
         reflect_(x, v, low, high)
         return
-    flat_x, flat_v = x.view(-1), v.view(-1)
-    n_rows = flat_x.numel() // BOX_CHECK_ROW
-    if n_rows >= BOX_CHECK_MIN_ROWS:
-        body = n_rows * BOX_CHECK_ROW
-        rows_x, rows_v = flat_x[:body].view(n_rows, BOX_CHECK_ROW), flat_v[:body].view(n_rows, BOX_CHECK_ROW)
-        inside = torch.logical_and(rows_x.amin(dim=1) > low, rows_x.amax(dim=1) < high)
-        leavers = torch.logical_not(inside, out=inside).nonzero().squeeze(1)
-        if 8 * leavers.numel() <= n_rows:  # a few rows: fold those (and the tail)
-            x_out, v_out = rows_x[leavers], rows_v[leavers]
-            _fold_chunks(x_out.view(-1), v_out.view(-1), low, high, scratch)
-            rows_x[leavers] = x_out
-            rows_v[leavers] = v_out
-            _fold_chunks(flat_x[body:], flat_v[body:], low, high, scratch)
-            return
-    _fold_chunks(flat_x, flat_v, low, high, scratch)
+    leavers = torch.logical_or(row_min <= low, row_max >= high).nonzero().squeeze(1)
+    if 4 * leavers.numel() > n_rows:  # leavers in most rows: fold everything
+        _fold_chunks(flat_x, flat_v, low, high, scratch)
+        return
+    if leavers.numel():
+        x_out, v_out = rows_x[leavers], rows_v[leavers]
+        _fold_chunks(x_out.view(-1), v_out.view(-1), low, high, scratch)
+        rows_x.index_copy_(0, leavers, x_out)
+        rows_v.index_copy_(0, leavers, v_out)
+    _fold_chunks(tail_x, tail_v, low, high, scratch)
 
 
 def _fold_chunks(x: Tensor, v: Tensor, low: float, high: float, scratch: tuple[Tensor, Tensor]) -> None:
