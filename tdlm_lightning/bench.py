@@ -236,9 +236,10 @@ class _ChunkTimer(L.Callback):
         self.end, self.last_step, self.chunks = time.perf_counter(), pl_module.md_step, self.chunks + 1
 
 
-def bench_train_path(args: argparse.Namespace, steps: int) -> tuple[float, int]:
+def bench_train_path(args: argparse.Namespace, steps: int) -> tuple[float, float, int]:
     """Seconds per MD step of build_run/execute with a composed config (1 measurement per decade),
-    and the number of chunks (each ends in a measurement)."""
+    the share of that time spent outside `integrate` (Lightning and the observers), and the
+    number of chunks (each ends in a measurement)."""
     from hydra import compose, initialize_config_dir
 
     from tdlm_lightning.run import build_run, execute
@@ -256,8 +257,20 @@ def bench_train_path(args: argparse.Namespace, steps: int) -> tuple[float, int]:
         run.datamodule.data = benchmark_data(args)  # setup() keeps it
         timer = _ChunkTimer()
         run.trainer.callbacks.append(timer)
+        inside = 0.0
+        integrate = run.machine.integrate
+
+        def timed_integrate(n_steps: int, optimizer: torch.optim.Optimizer | None = None) -> None:
+            nonlocal inside
+            start = time.perf_counter()
+            integrate(n_steps, optimizer)
+            _sync(run.machine.S.device)
+            inside += time.perf_counter() - start
+
+        run.machine.integrate = timed_integrate  # the instance attribute shadows the method
         execute(run)
-    return (timer.end - timer.start) / max(timer.last_step - timer.first_step, 1), timer.chunks
+    total = timer.end - timer.start
+    return total / max(timer.last_step - timer.first_step, 1), 1 - inside / total, timer.chunks
 
 
 # ------------------------------------------------------------------------------- report
@@ -320,7 +333,7 @@ def main(argv: list[str] | None = None) -> dict[str, float]:
     if "a" not in skip:
         results["a"] = bench_naive(make_machine(args), args.naive_steps)
     if "c" not in skip:
-        results["c"], chunks = bench_train_path(args, args.train_steps)
+        results["c"], outside, chunks = bench_train_path(args, args.train_steps)
     labels = {"a": "(a) naive autograd loop", "b": "(b) integrator, no Lightning", "c": "(c) train.py path"}
     for key in "abc":
         if key in results:
@@ -329,10 +342,9 @@ def main(argv: list[str] | None = None) -> dict[str, float]:
     if "a" in results:
         print(f"(b)/(a) = {results['a'] / b:.1f}x")
     if "c" in results:
-        per_chunk = (results["c"] - b) * args.train_steps / chunks
-        cost = (f"Lightning and the observers add {per_chunk * 1e3:.1f} ms per measurement" if per_chunk > 0
-                else "the difference is within timing noise")
-        print(f"(c)/(b) = {b / results['c']:.3f} over {args.train_steps} steps with {chunks} measurements: {cost}")
+        per_chunk = outside * results["c"] * args.train_steps / chunks
+        print(f"(c)/(b) = {b / results['c']:.3f} over {args.train_steps} steps; of (c)'s time {outside:.1%} is outside "
+              f"integrate (Lightning and the observers: {per_chunk * 1e3:.1f} ms per measurement, {chunks} of them)")
     flops = matmul_flops(args.M, args.N, args.L, R, n_input=pixels)
     mm = bench_matmul(machine, max(args.steps // 4, 5))
     results["gflops"], results["matmul_gflops"] = flops / b / 1e9, flops / mm / 1e9
