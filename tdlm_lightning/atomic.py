@@ -12,6 +12,8 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import IO
 
+import pandas as pd
+
 from tdlm_lightning import faults
 
 
@@ -42,3 +44,8 @@ def atomic_write(path: str | os.PathLike, write: Callable[[IO[bytes]], None]) ->
 def atomic_write_text(path: str | os.PathLike, text: str) -> None:
     """Atomically replace a text file's content."""
     atomic_write(path, lambda f: f.write(text.encode()))
+
+
+def atomic_write_csv(path: str | os.PathLike, frame: pd.DataFrame) -> None:
+    """Atomically replace a CSV file with a data frame (no index column)."""
+    atomic_write_text(path, frame.to_csv(index=False))

@@ -14,13 +14,12 @@ The table lives in memory (and in checkpoints) and is rewritten atomically to me
 
 from __future__ import annotations
 
-import io
 import os
 from typing import Any
 
 import pandas as pd
 
-from tdlm_lightning.atomic import atomic_write
+from tdlm_lightning.atomic import atomic_write_csv
 
 COLUMNS = ("quantity", "layer", "t_w", "t", "step", "mean", "sem", "n")
 
@@ -46,9 +45,7 @@ class MetricsTable:
         return None
 
     def write_csv(self, path: str | os.PathLike) -> None:
-        buffer = io.StringIO()
-        self.frame().to_csv(buffer, index=False)
-        atomic_write(path, lambda f: f.write(buffer.getvalue().encode()))
+        atomic_write_csv(path, self.frame())
 
     def state_dict(self) -> dict[str, Any]:
         return {"rows": list(self.rows)}

@@ -16,6 +16,7 @@ import pandas as pd
 
 from tdlm_lightning.analysis.phases import classify_layers, solid_depth
 from tdlm_lightning.analysis.relaxation import normalised, relaxation_times
+from tdlm_lightning.atomic import atomic_write_csv
 
 RELAXATION_FILE = "relaxation.csv"
 LAYERS_FILE = "layers.csv"
@@ -67,8 +68,8 @@ def summarize_run(frame: pd.DataFrame, depth: int, spawn_t_w: float | None, run_
         xi_s, xi_l = solid_depth(dict(zip(profile.layer, profile.q_star)))
         summary.update(xi_s=xi_s, xi_l=xi_l, q_star=dict(zip(map(int, profile.layer), map(float, profile.q_star))))
     if run_dir is not None:
-        taus.to_csv(Path(run_dir) / RELAXATION_FILE, index=False)
+        atomic_write_csv(Path(run_dir) / RELAXATION_FILE, taus)
         if not profile.empty:
-            profile.to_csv(Path(run_dir) / LAYERS_FILE, index=False)
+            atomic_write_csv(Path(run_dir) / LAYERS_FILE, profile)
     summary["relaxation"] = taus.to_dict(orient="records")
     return summary

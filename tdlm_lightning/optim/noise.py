@@ -11,7 +11,6 @@ back, so the generator is exactly where it would be without prefetch.
 
 from __future__ import annotations
 
-import math
 from concurrent.futures import Future, ThreadPoolExecutor
 
 import torch
