@@ -158,38 +158,35 @@ def _reflect_outside_(x: Tensor, v: Tensor, low: float, high: float, scratch: tu
     """
     flat_x, flat_v = x.view(-1), v.view(-1)
     n_rows = flat_x.numel() // BOX_CHECK_ROW
-    width = high - low
     if n_rows < BOX_CHECK_MIN_ROWS:
+        rows = None
         x_min, x_max = (t.item() for t in torch.aminmax(flat_x))
-        if low < x_min and x_max < high:
-            return
-        if low - width < x_min and x_max < high + width:
-            _fold_chunks(flat_x, flat_v, low, high, scratch)
-        else:
-            reflect_(x, v, low, high)
-        return
-    body = n_rows * BOX_CHECK_ROW
-    rows_x, rows_v = flat_x[:body].view(n_rows, BOX_CHECK_ROW), flat_v[:body].view(n_rows, BOX_CHECK_ROW)
-    row_min, row_max = rows_x.amin(dim=1), rows_x.amax(dim=1)
-    tail_x, tail_v = flat_x[body:], flat_v[body:]
-    x_min, x_max = row_min.min().item(), row_max.max().item()
-    if tail_x.numel():
-        x_min, x_max = min(x_min, tail_x.min().item()), max(x_max, tail_x.max().item())
+    else:
+        body = n_rows * BOX_CHECK_ROW
+        rows = flat_x[:body].view(n_rows, BOX_CHECK_ROW), flat_v[:body].view(n_rows, BOX_CHECK_ROW)
+        row_min, row_max = rows[0].amin(dim=1), rows[0].amax(dim=1)
+        tail_x, tail_v = flat_x[body:], flat_v[body:]
+        x_min, x_max = row_min.min().item(), row_max.max().item()
+        if tail_x.numel():
+            x_min, x_max = min(x_min, tail_x.min().item()), max(x_max, tail_x.max().item())
     if low < x_min and x_max < high:
         return
+    width = high - low
     if not (low - width < x_min and x_max < high + width):  # a second bounce, or a NaN
         reflect_(x, v, low, high)
         return
-    leavers = torch.logical_or(row_min <= low, row_max >= high).nonzero().squeeze(1)
-    if 4 * leavers.numel() > n_rows:  # leavers in most rows: fold everything
-        _fold_chunks(flat_x, flat_v, low, high, scratch)
-        return
-    if leavers.numel():
-        x_out, v_out = rows_x[leavers], rows_v[leavers]
-        _fold_chunks(x_out.view(-1), v_out.view(-1), low, high, scratch)
-        rows_x.index_copy_(0, leavers, x_out)
-        rows_v.index_copy_(0, leavers, v_out)
-    _fold_chunks(tail_x, tail_v, low, high, scratch)
+    if rows is not None:
+        leavers = torch.logical_or(row_min <= low, row_max >= high).nonzero().squeeze(1)
+        if 4 * leavers.numel() <= n_rows:  # leavers in a few rows: fold those (and the tail)
+            rows_x, rows_v = rows
+            if leavers.numel():
+                x_out, v_out = rows_x[leavers], rows_v[leavers]
+                _fold_chunks(x_out.view(-1), v_out.view(-1), low, high, scratch)
+                rows_x.index_copy_(0, leavers, x_out)
+                rows_v.index_copy_(0, leavers, v_out)
+            _fold_chunks(tail_x, tail_v, low, high, scratch)
+            return
+    _fold_chunks(flat_x, flat_v, low, high, scratch)
 
 
 def _fold_chunks(x: Tensor, v: Tensor, low: float, high: float, scratch: tuple[Tensor, Tensor]) -> None:
@@ -268,7 +265,7 @@ class LangevinOptimizer(torch.optim.Optimizer):
         if prefetch_noise is None:  # a worker thread pays off where another core is free
             prefetch_noise = self._device.type == "cpu" and len(os.sched_getaffinity(0)) > 1
         self._noise = NoiseSource(generator, self._device, prefetch=prefetch_noise)
-        self._noise_views: dict[tuple, list[Tensor]] = {}
+        self._noise_views: dict[torch.dtype, tuple[tuple, list[Tensor]]] = {}  # per dtype: (shapes, ptr), views
         self._init_velocity = init_velocity
         self._foreach = self._device.type == "cuda" if foreach is None else foreach
         self._work: dict[Tensor, Workspace] = {}
@@ -376,14 +373,14 @@ class LangevinOptimizer(torch.optim.Optimizer):
         buffers = self._noise.draw(plan)
         out: list[Tensor] = list(params)  # placeholders, each replaced by its noise view
         for dtype, idx in by_dtype.items():
-            shapes = tuple(params[i].shape for i in idx)
-            key = (dtype, shapes, buffers[dtype].data_ptr())
-            views = self._noise_views.get(key)
-            if views is None:
-                self._noise_views.clear()
+            key = (tuple(params[i].shape for i in idx), buffers[dtype].data_ptr())
+            cached = self._noise_views.get(dtype)
+            if cached is None or cached[0] != key:
+                shapes = key[0]
                 sizes = [math.prod(s) for s in shapes]
-                views = self._noise_views[key] = [c.view(s) for c, s in zip(buffers[dtype].split(sizes), shapes)]
-            for i, view in zip(idx, views):
+                views = [c.view(s) for c, s in zip(buffers[dtype].split(sizes), shapes)]
+                cached = self._noise_views[dtype] = (key, views)
+            for i, view in zip(idx, cached[1]):
                 out[i] = view
         return out, plan
 

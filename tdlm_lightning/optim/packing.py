@@ -41,7 +41,7 @@ def span(tensors: list[Tensor]) -> Tensor | None:
 
 
 class FlatSpans:
-    """A cache of `_span` results keyed by the tensors' addresses.
+    """A cache of `span` results keyed by the tensors' addresses.
 
     A cached span holds its storage alive, so an address in the cache cannot be reused by
     another allocation; the cache is emptied when it grows past a few layouts (after a reshape).
