@@ -6,10 +6,16 @@ import pytest
 import torch
 
 from tdlm_lightning.hamiltonian import TdlmState
+from tdlm_lightning.optim.langevin import fused_step_problem, verified_fused_step
 
 # The suite's tensors are small: one intra-op thread avoids oversubscribing the 2 CI cores
 # (with other processes busy, two threads made small-op tests up to 100x slower here).
 torch.set_num_threads(1)
+
+
+needs_fused_step = pytest.mark.skipif(verified_fused_step() is None,
+                                      reason=f"fused step unavailable here: {fused_step_problem()}")
+"""Tests of the compiled CPU step: skipped (with the reason) where no C compiler builds it."""
 
 
 def run_langevin(opt, x: torch.Tensor, dudx, steps: int) -> None:

@@ -7,6 +7,7 @@ directly (dU/dx), which is what any model's backward() produces.
 
 from __future__ import annotations
 
+import copy
 import io
 import math
 
@@ -16,6 +17,7 @@ import torch
 from conftest import run_langevin as _run
 
 from tdlm_lightning.optim import LangevinOptimizer, reflect_
+from tdlm_lightning.optim.packing import pack
 
 
 def _snapshots(opt, x, dudx, burn_in: int, n_snap: int, every: int, observable) -> float:
@@ -341,3 +343,45 @@ def test_paper_scheme_harmonic_position_variance():
     # relative sd ~0.15%; 2% is >10 sigma and well below the 8.6% effect.
     pot = _snapshots(opt, x, lambda y: k * y, 200, 10, 40, lambda y, v: k * y.square().mean())
     assert pot == pytest.approx(kt * dt * (2 - gamma) / (2 - w / (2 - gamma * dt / m)), rel=0.02)
+
+
+@pytest.mark.parametrize("fused_step", [False, None])
+def test_a_prepared_step_is_redone_whenever_groups_or_tensors_change(monkeypatch, fused_step):
+    """Steps that reuse their validated plan match steps that plan afresh, through every change
+    that a cached plan must notice (a stale one would update the old storage or use old values)."""
+
+    def run(cached: bool):
+        if not cached:
+            monkeypatch.setattr(LangevinOptimizer, "_step_key", lambda self: None)
+        torch.manual_seed(3)
+        a, b = (torch.nn.Parameter(t) for t in pack([torch.rand(30) * 2 - 1, torch.rand(4, 5) * 2 - 1]))
+        opt = LangevinOptimizer([a, b], dt=0.1, temperature=0.3, friction=1.0, bounds=(-1.0, 1.0),
+                                fused_step=fused_step)
+        a.grad, b.grad = pack([torch.empty_like(a), torch.empty_like(b)])  # one span, as the machine's forces
+
+        def steps(n, params=(a, b)):
+            for _ in range(n):
+                for p in params:  # gradients in place, as the machine's force buffers are
+                    if p.grad is None or p.grad.shape != p.shape:
+                        p.grad = torch.empty_like(p)
+                    torch.mul(p.detach(), 2.0, out=p.grad)
+                opt.step()
+
+        steps(3)
+        opt.param_groups[0]["dt"] = 0.05            # a scheduler changes a value
+        steps(2)
+        snapshot = copy.deepcopy(opt.state_dict())  # (same group values: only the velocities change)
+        a.data = a.data.clone()                     # new storage: a and b are no longer one span
+        steps(2)
+        opt.load_state_dict(snapshot)               # velocities replaced by the checkpoint's
+        steps(2)
+        b.grad = None                               # b frozen
+        steps(2, params=(a,))
+        b.data = b.data.reshape(5, 4).clone()
+        opt.resample_velocities()                   # new velocities of a new shape
+        steps(2)
+        monkeypatch.undo()
+        return [p.detach().clone() for p in (a, b)] + [opt.state[p]["velocity"].clone() for p in (a, b)]
+
+    for x, y in zip(run(cached=True), run(cached=False)):
+        assert torch.equal(x, y)

@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import pytest
 import torch
 
+from conftest import needs_fused_step
 from tdlm_lightning import bench
 from tdlm_lightning.optim import LangevinOptimizer
 from tdlm_lightning.optim.packing import FlatSpans, pack, span
@@ -17,31 +19,28 @@ def _params(packed: bool) -> list[torch.nn.Parameter]:
     return [torch.nn.Parameter(v) for v in values]
 
 
-def _run(packed: bool, monkeypatch):
-    lengths = []
-    update = LangevinOptimizer._update
-
-    def counted(self, hyper, damping, xs, *rest):
-        lengths.append(len(xs))
-        return update(self, hyper, damping, xs, *rest)
-
-    monkeypatch.setattr(LangevinOptimizer, "_update", counted)
+def _run(packed: bool, fused_step: bool):
+    """40 steps near the walls; the number of tensors each update call covers (3 loose, 1 span)."""
     params = _params(packed)
     opt = LangevinOptimizer(params, dt=0.1, temperature=0.05, friction=1.0, bounds=(-1.0, 1.0),
-                            generator=torch.Generator().manual_seed(1))
+                            generator=torch.Generator().manual_seed(1), fused_step=fused_step)
     grads = pack([torch.empty_like(p) for p in params]) if packed else [torch.empty_like(p) for p in params]
     for _ in range(40):
         for p, g in zip(params, grads):
             torch.mul(p.detach(), -2.0, out=g)  # U = -x^2 pushes walkers onto the walls
             p.grad = g
         opt.step()
-    return params, opt, set(lengths)
+    prepared = opt._prepared
+    calls = len(prepared.fused_calls) if fused_step else len(prepared.eager_calls[0][2])
+    assert not (prepared.eager_calls if fused_step else prepared.fused_calls)
+    return params, opt, calls
 
 
-def test_packed_parameters_take_the_flat_path_with_the_same_numbers(monkeypatch):
-    loose, loose_opt, loose_lists = _run(False, monkeypatch)
-    packed, packed_opt, packed_lists = _run(True, monkeypatch)
-    assert loose_lists == {3} and packed_lists == {1}  # three tensors, or one flat span
+@pytest.mark.parametrize("fused_step", [False, pytest.param(True, marks=needs_fused_step)])
+def test_packed_parameters_take_the_flat_path_with_the_same_numbers(fused_step):
+    loose, loose_opt, loose_calls = _run(False, fused_step)
+    packed, packed_opt, packed_calls = _run(True, fused_step)
+    assert loose_calls == 3 and packed_calls == 1  # three tensors, or one flat span
     for p, q in zip(loose, packed):
         assert torch.equal(p.detach(), q.detach())
         assert torch.equal(loose_opt.state[p]["velocity"], packed_opt.state[q]["velocity"])

@@ -10,16 +10,19 @@ from __future__ import annotations
 import math
 import numbers
 import os
+import warnings
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass
+from functools import lru_cache
 from typing import Any
 
 import torch
 from torch import Tensor
 
+from tdlm_lightning.optim import fused
 from tdlm_lightning.optim.noise import NoisePlan, NoiseSource, plan_of
 from tdlm_lightning.optim.packing import FlatSpans, pack
-from tdlm_lightning.optim.walls import Workspace, reflect_, reflect_once_, reflect_workspace
+from tdlm_lightning.optim.walls import Workspace, interior, reflect_, reflect_once_, reflect_workspace
 
 __all__ = ["LangevinOptimizer"]
 
@@ -198,6 +201,95 @@ def _fold_chunks(x: Tensor, v: Tensor, low: float, high: float, scratch: tuple[T
         reflect_once_(xc, vc, low, high, scratch[0][:n], scratch[1][:n])
 
 
+PROBE_SIZE = 3 * 512 + 37
+"""Elements per probe of the fused kernel's check: several of its blocks and a ragged end."""
+
+
+def _probe(dtype: torch.dtype, seed: int) -> tuple[Tensor, Tensor, Tensor]:
+    """Positions, velocities and gradients that leave the box by less and by more than its width,
+    land on a wall, and carry a NaN: every branch of the walls."""
+    g = torch.Generator().manual_seed(seed)
+    x = torch.rand(PROBE_SIZE, generator=g, dtype=torch.float64).mul_(2).sub_(1).mul_(0.999)
+    speed = torch.tensor([1e-2, 1.0, 1e2, 3e2, 1e4], dtype=torch.float64)[torch.arange(PROBE_SIZE) % 5]
+    v = torch.randn(PROBE_SIZE, generator=g, dtype=torch.float64) * speed
+    grad = torch.randn(PROBE_SIZE, generator=g, dtype=torch.float64)
+    x[7], v[7], grad[7] = 1.0, 0.0, 0.0
+    grad[11] = math.nan
+    return x.to(dtype), v.to(dtype), grad.to(dtype)
+
+
+def _same(a: Tensor, b: Tensor) -> bool:
+    """Equal element by element, NaN where the other is NaN."""
+    nan = torch.isnan(a)
+    return torch.equal(nan, torch.isnan(b)) and torch.equal(a.masked_fill(nan, 0), b.masked_fill(nan, 0))
+
+
+def fused_step_mismatch(kernel: fused.FusedStep) -> str | None:
+    """The first probe on which ``kernel`` and the eager step differ (None: bit-identical on all).
+
+    Probes cover both schemes, with noise, damping only and neither, with and without walls,
+    in float32 and float64, through `LangevinOptimizer.step` with the same generator.
+    """
+    for dtype in fused.DTYPES:
+        for scheme in SCHEMES:
+            for temperature, friction in ((1e-3, 1.0), (0.0, 1.0), (0.0, 0.0)):
+                for bounds in ((-1.0, 1.0), None):
+                    x, v, grad = _probe(dtype, seed=len(scheme) + int(1e3 * temperature))
+                    results = []
+                    for kernel_or_none in (None, kernel):
+                        p = x.clone().requires_grad_(True)
+                        p.grad = grad.clone()
+                        opt = LangevinOptimizer([p], dt=1e-2, temperature=temperature, friction=friction,
+                                                bounds=bounds, scheme=scheme, init_velocity="zero",
+                                                generator=torch.Generator().manual_seed(3), prefetch_noise=False,
+                                                fused_step=False)
+                        opt.state[p]["velocity"].copy_(v)
+                        opt._fused = kernel_or_none
+                        opt.step()
+                        results.append((p.detach(), opt.state[p]["velocity"]))
+                    (x_eager, v_eager), (x_fused, v_fused) = results
+                    if not (_same(x_eager, x_fused) and _same(v_eager, v_fused)):
+                        return f"{dtype}, scheme {scheme!r}, temperature {temperature}, friction {friction}, " \
+                               f"bounds {bounds}"
+    return None
+
+
+_FUSED_PROBLEM: list[str] = []
+
+
+@lru_cache(maxsize=1)
+def verified_fused_step() -> fused.FusedStep | None:
+    """The fused kernel if it builds and reproduces the eager step bit for bit here, else None (one warning)."""
+    kernel = fused.load()
+    if kernel is None:
+        _FUSED_PROBLEM.append(fused.build_error() or "it did not build")
+        return None
+    mismatch = fused_step_mismatch(kernel)
+    if mismatch is not None:
+        _FUSED_PROBLEM.append(f"{kernel.path} differs from the eager step ({mismatch})")
+        warnings.warn(f"fused Langevin step not used: {_FUSED_PROBLEM[-1]}; the eager step runs instead",
+                      RuntimeWarning, stacklevel=2)
+        return None
+    return kernel
+
+
+def fused_step_problem() -> str | None:
+    """Why `verified_fused_step` gave None, if it did."""
+    return _FUSED_PROBLEM[-1] if _FUSED_PROBLEM else None
+
+
+@dataclass
+class _PreparedStep:
+    """A validated step: its key, noise plan and groups, and once bound to the noise buffers, its calls."""
+
+    key: tuple | None
+    noise_plan: NoisePlan
+    groups: list[tuple[_Hyper, float, float, list[Tensor], list[Tensor]]]
+    fused_calls: list[tuple[Tensor, Tensor, Tensor, Tensor | None, fused.StepParams]] | None = None
+    eager_calls: list[tuple[_Hyper, float, list[Tensor], list[Tensor], list[Tensor], list[Tensor] | None]] | None = None
+    bound_to: tuple[int, ...] | None = None
+
+
 class LangevinOptimizer(torch.optim.Optimizer):
     r"""Underdamped Langevin dynamics with optional elastic walls (k_B = 1, force = -p.grad).
 
@@ -242,6 +334,7 @@ class LangevinOptimizer(torch.optim.Optimizer):
         generator: torch.Generator | None = None,
         foreach: bool | None = None,
         prefetch_noise: bool | None = None,
+        fused_step: bool | None = None,
     ) -> None:
         if init_velocity not in INIT_VELOCITIES:
             raise ValueError(f"init_velocity must be one of {INIT_VELOCITIES}, got {init_velocity!r}")
@@ -249,6 +342,8 @@ class LangevinOptimizer(torch.optim.Optimizer):
             raise ValueError(f"foreach must be None, True or False, got {foreach!r}")
         if prefetch_noise is not None and not isinstance(prefetch_noise, bool):
             raise ValueError(f"prefetch_noise must be None, True or False, got {prefetch_noise!r}")
+        if fused_step is not None and not isinstance(fused_step, bool):
+            raise ValueError(f"fused_step must be None, True or False, got {fused_step!r}")
         if generator is not None and not isinstance(generator, torch.Generator):
             raise ValueError(f"generator must be a torch.Generator or None, got {type(generator).__name__}")
         defaults = dict(dt=dt, temperature=temperature, friction=friction, mass=mass, bounds=bounds, scheme=scheme)
@@ -265,7 +360,7 @@ class LangevinOptimizer(torch.optim.Optimizer):
         if prefetch_noise is None:  # a worker thread pays off where another core is free
             prefetch_noise = self._device.type == "cpu" and len(os.sched_getaffinity(0)) > 1
         self._noise = NoiseSource(generator, self._device, prefetch=prefetch_noise)
-        self._noise_views: dict[torch.dtype, tuple[tuple, list[Tensor]]] = {}  # per dtype: (shapes, ptr), views
+        self._prepared: _PreparedStep | None = None
         self._init_velocity = init_velocity
         self._foreach = self._device.type == "cuda" if foreach is None else foreach
         self._work: dict[Tensor, Workspace] = {}
@@ -275,8 +370,26 @@ class LangevinOptimizer(torch.optim.Optimizer):
         # On CPU a min/max pass (and its free host sync) lets the reflection be skipped when no
         # coordinate left the box; on an accelerator the branch-free fold runs unconditionally.
         self._check_box = self._device.type == "cpu"
+        self._fused = self._fused_kernel(fused_step)
+        self._fused_params: dict[tuple, fused.StepParams] = {}
         for group in self.param_groups:
             self._init_velocities(group)
+
+    def _fused_kernel(self, wanted: bool | None) -> fused.FusedStep | None:
+        """The checked one-pass CPU kernel when ``fused_step`` asks for it (None: where available)."""
+        if wanted is False or (wanted is None and (self._device.type != "cpu" or not fused.enabled_by_default())):
+            return None
+        if self._device.type != "cpu":
+            raise ValueError(f"fused_step=True needs CPU parameters, got {self._device}")
+        kernel = verified_fused_step()
+        if kernel is None and wanted:
+            raise RuntimeError(f"fused_step=True but the fused kernel is unavailable: {fused_step_problem()}")
+        return kernel
+
+    @property
+    def uses_fused_step(self) -> bool:
+        """Whether contiguous CPU parameters are updated by the compiled one-pass kernel."""
+        return self._fused is not None
 
     @property
     def generator(self) -> torch.Generator:
@@ -366,51 +479,91 @@ class LangevinOptimizer(torch.optim.Optimizer):
             work = self._work[p] = reflect_workspace(p)
         return work
 
-    def _draw_noise(self, params: list[Tensor], stds: list[float]) -> tuple[list[Tensor], NoisePlan]:
-        """Gaussian noise shaped like ``params`` with the given stds (one draw per dtype), and its plan."""
-        by_dtype = _by_dtype(params)
-        plan = plan_of([(params[i].dtype, params[i].numel(), stds[i]) for idx in by_dtype.values() for i in idx])
-        buffers = self._noise.draw(plan)
-        out: list[Tensor] = list(params)  # placeholders, each replaced by its noise view
-        for dtype, idx in by_dtype.items():
-            key = (tuple(params[i].shape for i in idx), buffers[dtype].data_ptr())
-            cached = self._noise_views.get(dtype)
-            if cached is None or cached[0] != key:
-                shapes = key[0]
-                sizes = [math.prod(s) for s in shapes]
-                views = [c.view(s) for c, s in zip(buffers[dtype].split(sizes), shapes)]
-                cached = self._noise_views[dtype] = (key, views)
-            for i, view in zip(idx, cached[1]):
-                out[i] = view
-        return out, plan
+    def _step_key(self) -> tuple | None:
+        """What a prepared step depends on: group values and every tensor's identity and layout.
+
+        The prepared calls hold the tensors they update, so no address in the key can be
+        reused by another tensor while the key is cached. None (no caching) for unhashable values.
+        """
+        key: list[Any] = []
+        for group in self.param_groups:
+            values = _group_key(group)
+            if values is None:
+                return None
+            key.append(values)
+            for p in group["params"]:
+                g = p.grad
+                v = self.state[p].get("velocity")
+                key.append(None if g is None else (
+                    p.data_ptr(), p.dtype, p.shape, p.stride(), g.data_ptr(), g.dtype, g.shape, g.stride(),
+                    None if v is None else (v.data_ptr(), v.shape, v.stride())))
+        return tuple(key)
+
+    def _prepare(self, key: tuple | None) -> _PreparedStep:
+        """Validate every group and parameter (before the generator advances) and plan the noise."""
+        groups = []
+        for group in self.param_groups:
+            params = [p for p in group["params"] if p.grad is not None]
+            if params:
+                groups.append((*self._plan(group), params, [self._velocity(p) for p in params]))
+        noisy = [(p, std) for _, _, std, params, _ in groups if std > 0 for p in params]
+        by_dtype = _by_dtype([p for p, _ in noisy])
+        plan = plan_of([(noisy[i][0].dtype, noisy[i][0].numel(), noisy[i][1]) for idx in by_dtype.values() for i in idx])
+        return _PreparedStep(key, plan, groups)
+
+    def _bind(self, prepared: _PreparedStep, buffers: dict[torch.dtype, Tensor]) -> None:
+        """Cut the noise buffers into per-parameter views and split the work into fused and eager calls."""
+        views: dict[int, Tensor] = {}  # id(param) -> its noise
+        for dtype, segments in prepared.noise_plan:
+            noisy = [p for _, _, std, params, _ in prepared.groups if std > 0 for p in params if p.dtype == dtype]
+            for p, chunk in zip(noisy, buffers[dtype].split([n for n, _ in segments])):
+                views[id(p)] = chunk.view(p.shape)
+        prepared.fused_calls, prepared.eager_calls = [], []
+        for hyper, damping, std, params, velocities in prepared.groups:
+            for idx in _by_dtype(params).values():
+                xs, vs, grads, noise = self._flat_or_lists(
+                    [params[i] for i in idx], [velocities[i] for i in idx], [params[i].grad for i in idx],
+                    [views[id(params[i])] for i in idx] if std > 0 else None)
+                rest = []
+                for i, (x, v, g) in enumerate(zip(xs, vs, grads)):
+                    n = None if noise is None else noise[i]
+                    if self._fused is not None and fused.FusedStep.accepts([x, v, g] if n is None else [x, v, g, n]):
+                        prepared.fused_calls.append((x, v, g, n, self._step_params(hyper, damping, n is not None,
+                                                                                     x.dtype)))
+                    else:
+                        rest.append((x, v, g, n))
+                if rest:
+                    xs, vs, grads, ns = (list(t) for t in zip(*rest))
+                    prepared.eager_calls.append((hyper, damping, xs, vs, grads, None if noise is None else ns))
+        prepared.bound_to = tuple(b.data_ptr() for b in buffers.values())
 
     @torch.no_grad()
     def step(self, closure: Callable[[], Any] | None = None) -> Any:
-        """Advance every parameter with a gradient by one Langevin step of length dt."""
+        """Advance every parameter with a gradient by one Langevin step of length dt.
+
+        The validated plan of a step is kept while the groups' values and the tensors' layouts
+        stay the same (`_step_key`), so a step costs one noise draw and the update kernels.
+        """
         loss = None
         if closure is not None:
             with torch.enable_grad():
                 loss = closure()
-        plans = []  # validate everything before the generator advances
-        for group in self.param_groups:
-            params = [p for p in group["params"] if p.grad is not None]
-            if params:
-                plans.append((*self._plan(group), params, [self._velocity(p) for p in params]))
-        # All the noise of this step in one draw (per dtype), consumed group by group in order.
-        noisy = [(p, std) for _, _, std, params, _ in plans if std > 0 for p in params]
-        all_noise, plan = self._draw_noise(*map(list, zip(*noisy))) if noisy else ([], ())
-        noise = iter(all_noise)
-        for hyper, damping, std, params, velocities in plans:
-            group_noise = [next(noise) for _ in params] if std > 0 else None
-            for idx in _by_dtype(params).values():
-                self._update(hyper, damping, *self._flat_or_lists(
-                    [params[i] for i in idx],
-                    [velocities[i] for i in idx],
-                    [params[i].grad for i in idx],
-                    None if group_noise is None else [group_noise[i] for i in idx],
-                ))
-        if plan:
-            self._noise.consumed(plan)  # the next step's noise may be drawn from now on
+        key = self._step_key()
+        prepared = self._prepared
+        if prepared is None or key is None or prepared.key != key:
+            prepared = self._prepared = self._prepare(key)
+        # All the noise of this step in one draw (per dtype).
+        buffers = self._noise.draw(prepared.noise_plan) if prepared.noise_plan else {}
+        if prepared.bound_to != tuple(b.data_ptr() for b in buffers.values()):
+            self._bind(prepared, buffers)
+        for x, v, g, n, params in prepared.fused_calls:
+            self._fused(x, v, g, n, params)
+        for call in prepared.eager_calls:
+            self._update(*call)
+        if prepared.noise_plan:
+            self._noise.consumed(prepared.noise_plan)  # the next step's noise may be drawn from now on
+        if key is None:
+            self._prepared = None  # its tensors could change unseen
         return loss
 
     def _flat_or_lists(
@@ -437,7 +590,7 @@ class LangevinOptimizer(torch.optim.Optimizer):
         grads: list[Tensor],
         noise: list[Tensor] | None,
     ) -> None:
-        """One step of ``hyper.scheme`` on tensors of one dtype; ``noise`` is already scaled by its std."""
+        """The eager step of ``hyper.scheme`` on tensors of one dtype; ``noise`` is already scaled by its std."""
         foreach = self._foreach
 
         def thermostat() -> None:
@@ -465,6 +618,21 @@ class LangevinOptimizer(torch.optim.Optimizer):
             thermostat()
             _add_(vs, grads, -hyper.dt / hyper.mass, foreach)
             drift(hyper.dt)
+
+    def _step_params(self, hyper: _Hyper, damping: float, noisy: bool, dtype: torch.dtype) -> fused.StepParams:
+        """The fused kernel's description of one step (cached per group values and dtype)."""
+        key = (hyper, damping, noisy, dtype)
+        params = self._fused_params.get(key)
+        if params is None:
+            low, high = hyper.bounds if hyper.bounds is not None else (-math.inf, math.inf)
+            lo_in, hi_in = interior(low, high, dtype) if hyper.bounds is not None else (low, high)
+            thermostat = (fused.THERMOSTAT_NOISE if noisy
+                          else fused.THERMOSTAT_DAMP if damping != 1.0 else fused.THERMOSTAT_NONE)
+            drift = hyper.dt / 2 if hyper.scheme == "baoa" else hyper.dt
+            params = self._fused_params[key] = fused.StepParams(
+                fused.SCHEMES[hyper.scheme], thermostat, hyper.bounds is not None, -hyper.dt / hyper.mass, drift,
+                damping, low, high, lo_in, hi_in)
+        return params
 
     def kinetic_energy(self) -> Tensor:
         """Sum of m v^2 / 2 over all parameters, a 0-dim tensor on their device (no host sync)."""

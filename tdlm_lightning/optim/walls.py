@@ -13,7 +13,7 @@ from functools import lru_cache
 
 import torch
 
-__all__ = ["reflect_", "reflect_once_", "reflect_workspace"]
+__all__ = ["interior", "reflect_", "reflect_once_", "reflect_workspace"]
 
 Workspace = tuple[torch.Tensor, torch.Tensor, torch.Tensor]
 
@@ -24,7 +24,7 @@ def reflect_workspace(x: torch.Tensor) -> Workspace:
 
 
 @lru_cache(maxsize=64)
-def _interior(low: float, high: float, dtype: torch.dtype) -> tuple[float, float]:
+def interior(low: float, high: float, dtype: torch.dtype) -> tuple[float, float]:
     """The representable values of ``dtype`` just inside (low, high)."""
     lo, hi = torch.tensor([low, high], dtype=dtype)
     return torch.nextafter(lo, hi).item(), torch.nextafter(hi, lo).item()
@@ -65,7 +65,7 @@ def reflect_(
     # A fold that rounds exactly onto (or just beyond) a wall, or a particle that landed on it,
     # is moved to the nearest representable interior value, so positions stay in the OPEN
     # interval. This moves values by round-off only and leaves interior values alone.
-    lo_in, hi_in = _interior(low, high, x.dtype)
+    lo_in, hi_in = interior(low, high, x.dtype)
     x.clamp_(lo_in, hi_in)
 
 
@@ -82,5 +82,5 @@ def reflect_once_(x: torch.Tensor, v: torch.Tensor, low: float, high: float, wal
     torch.ne(x, wall, out=flip)  # 1.0 outside the box, 0.0 inside (or on a wall)
     x.lerp_(wall, 2.0)           # x + 2 (wall - x): unchanged inside
     v.addcmul_(v, flip, value=-2.0)
-    lo_in, hi_in = _interior(low, high, x.dtype)
+    lo_in, hi_in = interior(low, high, x.dtype)
     x.clamp_(lo_in, hi_in)

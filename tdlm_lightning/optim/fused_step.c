@@ -1,0 +1,145 @@
+/* One Langevin step (kick, drift, walls, thermostat) over a flat array in a single pass.
+ *
+ * The eager optimizer runs each operation as its own torch kernel over the whole state (about
+ * ten passes through memory per step). Here every element goes through the same operations in
+ * the same order, block by block in L1 cache, so memory is read and written once. Every
+ * operation rounds as torch's CPU kernel does (torch's add with alpha is one fused multiply-
+ * add: fma(other, alpha, self)); the caller checks at load time that the results are
+ * bit-identical to the eager path on this machine and uses this kernel only then.
+ * Built with -ffp-contract=off, so the compiler adds no contraction of its own.
+ */
+#include <math.h>
+#include <pthread.h>
+#include <stdint.h>
+
+#define BLOCK 512
+
+enum { SCHEME_BAOA = 0, SCHEME_PAPER = 1 };
+enum { THERMOSTAT_NONE = 0, THERMOSTAT_DAMP = 1, THERMOSTAT_NOISE = 2 };
+
+typedef struct {
+    int scheme, thermostat, walls;
+    double kick;     /* -dt/m */
+    double drift;    /* dt/2 (baoa) or dt (paper) */
+    double damping;
+    double low, high, lo_in, hi_in; /* the box and the representable values just inside it */
+} step_params;
+
+/* `reflect_` (walls.py) for one element that is not strictly inside the box, operation by
+ * operation: fold with period 2w, flip v on an odd number of bounces, move onto the interior. */
+#define DEFINE_FOLD(T, FMA, ROUND, COPYSIGN)                                                   \
+    static inline void fold_##T(T *px, T *pv, T low, T high, T inv2w, T m2w, T lo_in, T hi_in) { \
+        T x = *px, v = *pv;                                                                    \
+        T wall = x < low ? low : (x > high ? high : x); /* a NaN stays NaN, as in torch.clamp */ \
+        T u = (x - wall) * inv2w;                                                              \
+        T q = u - ROUND(u);                                                                    \
+        u = COPYSIGN(q, u);                                                                    \
+        x = FMA(u, m2w, wall);                                                                 \
+        T odd = (q * u > (T)0) ? (T)1 : (T)0;                                                  \
+        *pv = v + ((T)-2 * v) * odd;                                                           \
+        *px = x < lo_in ? lo_in : (x > hi_in ? hi_in : x);                                     \
+    }
+
+/* Positions drift by h*v, then everything not strictly inside (low, high) is folded back. */
+#define DEFINE_DRIFT(T, FMA)                                                                   \
+    static inline void drift_##T(T *x, T *v, long n, T h, const step_params *p, T low, T high, \
+                                 T inv2w, T m2w, T lo_in, T hi_in) {                           \
+        if (!p->walls) {                                                                       \
+            for (long i = 0; i < n; i++) x[i] = FMA(v[i], h, x[i]);                            \
+            return;                                                                            \
+        }                                                                                      \
+        int outside = 0;                                                                       \
+        for (long i = 0; i < n; i++) {                                                         \
+            T y = FMA(v[i], h, x[i]);                                                          \
+            x[i] = y;                                                                          \
+            outside |= !((y > low) & (y < high));                                              \
+        }                                                                                      \
+        if (!outside) return;                                                                  \
+        for (long i = 0; i < n; i++)                                                           \
+            if (!(x[i] > low && x[i] < high)) fold_##T(x + i, v + i, low, high, inv2w, m2w, lo_in, hi_in); \
+    }
+
+#define DEFINE_STEP(T, FMA)                                                                    \
+    static void thermostat_##T(T *v, const T *noise, long n, T damping, int mode) {           \
+        if (mode == THERMOSTAT_NOISE)                                                          \
+            for (long i = 0; i < n; i++) v[i] = FMA(v[i], damping, noise[i]);                  \
+        else if (mode == THERMOSTAT_DAMP)                                                      \
+            for (long i = 0; i < n; i++) v[i] = v[i] * damping;                                \
+    }                                                                                          \
+    static void step_range_##T(T *x, T *v, const T *g, const T *noise, long n, const step_params *p) { \
+        const T kick = (T)p->kick, h = (T)p->drift, damping = (T)p->damping;                   \
+        const T low = (T)p->low, high = (T)p->high, lo_in = (T)p->lo_in, hi_in = (T)p->hi_in;  \
+        const T inv2w = (T)(0.5 / (p->high - p->low)), m2w = (T)(-2.0 * (p->high - p->low));   \
+        for (long start = 0; start < n; start += BLOCK) {                                      \
+            long m = n - start < BLOCK ? n - start : BLOCK;                                    \
+            T *xb = x + start, *vb = v + start;                                                \
+            const T *gb = g + start, *nb = noise ? noise + start : 0;                          \
+            if (p->scheme == SCHEME_BAOA) {                                                    \
+                for (long i = 0; i < m; i++) vb[i] = FMA(gb[i], kick, vb[i]);                  \
+                drift_##T(xb, vb, m, h, p, low, high, inv2w, m2w, lo_in, hi_in);               \
+                thermostat_##T(vb, nb, m, damping, p->thermostat);                             \
+                drift_##T(xb, vb, m, h, p, low, high, inv2w, m2w, lo_in, hi_in);               \
+            } else {                                                                           \
+                thermostat_##T(vb, nb, m, damping, p->thermostat);                             \
+                for (long i = 0; i < m; i++) vb[i] = FMA(gb[i], kick, vb[i]);                  \
+                drift_##T(xb, vb, m, h, p, low, high, inv2w, m2w, lo_in, hi_in);               \
+            }                                                                                  \
+        }                                                                                      \
+    }
+
+DEFINE_FOLD(float, fmaf, nearbyintf, copysignf)
+DEFINE_FOLD(double, fma, nearbyint, copysign)
+DEFINE_DRIFT(float, fmaf)
+DEFINE_DRIFT(double, fma)
+DEFINE_STEP(float, fmaf)
+DEFINE_STEP(double, fma)
+
+/* Threads split the array into contiguous parts; the result does not depend on the split. */
+typedef struct {
+    void *x, *v;
+    const void *g, *noise;
+    long n;
+    const step_params *p;
+    int is_double;
+} step_job;
+
+static void *run_job(void *arg) {
+    step_job *j = (step_job *)arg;
+    if (j->is_double)
+        step_range_double(j->x, j->v, j->g, j->noise, j->n, j->p);
+    else
+        step_range_float(j->x, j->v, j->g, j->noise, j->n, j->p);
+    return 0;
+}
+
+#define MAX_THREADS 64
+
+/* The entry point: x, v updated in place from g (dE/dx) and noise (already scaled; may be NULL
+ * unless thermostat == THERMOSTAT_NOISE), on up to n_threads threads (a part whose thread
+ * cannot start runs on the calling thread). */
+void tdlm_langevin_step(int is_double, void *x, void *v, const void *g, const void *noise, long n,
+                        const step_params *p, int n_threads) {
+    if (n_threads < 1) n_threads = 1;
+    if (n_threads > MAX_THREADS) n_threads = MAX_THREADS;
+    long per = (n + n_threads - 1) / n_threads;
+    per = (per + BLOCK - 1) / BLOCK * BLOCK;
+    size_t size = is_double ? sizeof(double) : sizeof(float);
+    step_job jobs[MAX_THREADS];
+    pthread_t threads[MAX_THREADS];
+    int started[MAX_THREADS] = {0};
+    int n_jobs = 0;
+    for (long begin = 0; begin < n && n_jobs < n_threads; begin += per, n_jobs++) {
+        long len = n - begin < per ? n - begin : per;
+        jobs[n_jobs] = (step_job){(char *)x + begin * size, (char *)v + begin * size, (const char *)g + begin * size,
+                                  noise ? (const char *)noise + begin * size : 0, len, p, is_double};
+    }
+    for (int t = 1; t < n_jobs; t++) /* the calling thread does the first part */
+        started[t] = pthread_create(&threads[t], 0, run_job, &jobs[t]) == 0;
+    run_job(&jobs[0]);
+    for (int t = 1; t < n_jobs; t++) {
+        if (started[t])
+            pthread_join(threads[t], 0);
+        else
+            run_job(&jobs[t]);
+    }
+}
