@@ -306,8 +306,8 @@ class LangevinOptimizer(torch.optim.Optimizer):
 
     With ``bounds=(low, high)`` positions are reflected specularly into the open interval after
     every drift (:func:`~tdlm_lightning.optim.walls.reflect_`). dt, temperature, friction, mass,
-    bounds and scheme live in each param group and are re-read (and re-validated) at every
-    step, so groups may differ and a scheduler may change them. Parameters whose ``grad`` is
+    bounds and scheme live in each param group and are re-read at every step (and re-validated
+    whenever they change), so groups may differ and a scheduler may change them. Parameters whose ``grad`` is
     None are skipped entirely (position and velocity frozen), as torch optimizers do.
 
     Velocities are ``self.state[p]["velocity"]`` (Maxwell-Boltzmann at the group's kT, or zero,
@@ -318,7 +318,9 @@ class LangevinOptimizer(torch.optim.Optimizer):
     draws for the next step run on a worker thread during the caller's force evaluation, with
     the same stream (:class:`~tdlm_lightning.optim.noise.NoiseSource`). ``foreach=None`` uses
     the ``torch._foreach_*`` kernels on CUDA and a plain loop elsewhere; both give the same
-    numbers.
+    numbers. ``fused_step=None`` (default) updates contiguous CPU float32/64 parameters with a
+    compiled one-pass kernel where it builds and reproduces the eager step bit for bit
+    (:mod:`~tdlm_lightning.optim.fused`); ``False`` never, ``True`` requires it.
     """
 
     def __init__(
