@@ -23,6 +23,7 @@ from typing import NamedTuple
 import torch
 from torch import Tensor
 
+from tdlm_lightning.force_tail import scale_and_derive_
 from tdlm_lightning.optim.packing import packed_empty_like
 
 
@@ -128,7 +129,7 @@ def analytic_forces(
     For one layer, with h = S_{l-1} J_l^T, th = tanh(h), r = S_l - th and g = r / E_l:
     dE_l/dS_l = g,  dE_l/dS_{l-1} = d J_l,  dE_l/dJ_l = d^T S_{l-1}  with d = g (th^2 - 1).
     At E_l = 0 exactly the subgradient g = 0 is taken (a satisfied layer exerts no force, no NaN).
-    With `out` every result except the (fresh) energies is written into its buffers; about 25
+    With `out` every result except the (fresh) energies is written into its buffers; about 20
     kernels per call, the first layer's product with the shared images one GEMM over replicas
     (over the images' varying pixels only, see `ForceBuffers`).
     """
@@ -157,19 +158,18 @@ def analytic_forces(
         return energies, None
     # 1/E, and 0 where E == 0 (1/0 = inf -> 0; a residual so small that 1/E overflows gets 0 too).
     inverse = torch.reciprocal(out.norms, out=out.inverse).nan_to_num_(posinf=0.0)
-    grad_S.view(n_hidden, R, M * N).mul_(inverse[:-1].unsqueeze(2))
-    r_out.mul_(inverse[-1].view(R, 1, 1))
 
-    # d = g (th^2 - 1), written over th; every d is formed before grad_S gains its down-terms.
+    # Per layer g = r / E over r, then d = g (th^2 - 1) over th (one compiled pass where
+    # available, `force_tail`); every d is formed before grad_S gains its down-terms.
     one = out.minus_one
-    d_in = torch.addcmul(one, th_in, th_in, out=th_in).mul_(grad_S[0].transpose(0, 1))
-    out.first_layer_weight_gradient(d_in.view(M, R * N), images)
-    d_mid = torch.addcmul(one, th_mid, th_mid, out=th_mid).mul_(g_mid)
-    torch.bmm(d_mid.transpose(1, 2), x_mid, out=grad_J_mid.view(n_mid * R, N, N))
-    d_out = torch.addcmul(one, th_out, th_out, out=th_out).mul_(r_out)
-    torch.bmm(d_out.transpose(1, 2), x_last, out=grad_J_out)
-    grad_S[:-1].view(n_mid * R, M, N).baddbmm_(d_mid, j_mid)
-    grad_S[-1].baddbmm_(d_out, J_out)
+    scale_and_derive_(grad_S[0], th_in.transpose(0, 1), inverse[0], one)
+    out.first_layer_weight_gradient(th_in.view(M, R * N), images)
+    scale_and_derive_(g_mid, th_mid, inverse[1:-1].reshape(-1), one)
+    torch.bmm(th_mid.transpose(1, 2), x_mid, out=grad_J_mid.view(n_mid * R, N, N))
+    scale_and_derive_(r_out, th_out, inverse[-1], one)
+    torch.bmm(th_out.transpose(1, 2), x_last, out=grad_J_out)
+    grad_S[:-1].view(n_mid * R, M, N).baddbmm_(th_mid, j_mid)
+    grad_S[-1].baddbmm_(th_out, J_out)
     return energies, out.grads
 
 

@@ -2,14 +2,13 @@
 
 from __future__ import annotations
 
-import ctypes
 import warnings
 
 import pytest
 import torch
 
 from conftest import needs_fused_step
-from tdlm_lightning import bench
+from tdlm_lightning import bench, native
 from tdlm_lightning.optim import LangevinOptimizer, fused, langevin
 
 
@@ -23,7 +22,7 @@ def test_the_kernel_is_used_by_default_on_cpu_unless_turned_off(monkeypatch):
     p = torch.nn.Parameter(torch.zeros(10))
     assert _optimizer([p], None, dt=0.1, temperature=1.0, friction=1.0).uses_fused_step
     assert not _optimizer([p], False, dt=0.1, temperature=1.0, friction=1.0).uses_fused_step
-    monkeypatch.setenv("TDLM_FUSED_STEP", "0")
+    monkeypatch.setenv("TDLM_NATIVE", "0")
     assert not _optimizer([p], None, dt=0.1, temperature=1.0, friction=1.0).uses_fused_step
     assert _optimizer([p], True, dt=0.1, temperature=1.0, friction=1.0).uses_fused_step  # asked for explicitly
 
@@ -101,7 +100,7 @@ def test_the_load_time_check_catches_a_kernel_that_rounds_or_reflects_differentl
 def test_without_a_compiler_the_eager_step_runs_and_asking_for_the_kernel_fails_clearly(monkeypatch, tmp_path):
     monkeypatch.setenv("CC", str(tmp_path / "no-such-cc"))
     monkeypatch.setenv("TDLM_CACHE_DIR", str(tmp_path / "cache"))
-    monkeypatch.setattr(fused, "load", fused.load.__wrapped__)  # uncached for this test
+    monkeypatch.setattr(native, "load", native.load.__wrapped__)  # uncached for this test
     monkeypatch.setattr(langevin, "verified_fused_step", langevin.verified_fused_step.__wrapped__)
     p = torch.nn.Parameter(torch.zeros(10))
     with warnings.catch_warnings(record=True) as caught:
@@ -119,14 +118,14 @@ def test_without_a_compiler_the_eager_step_runs_and_asking_for_the_kernel_fails_
 @needs_fused_step
 def test_the_library_is_built_once_per_cache_and_loads_from_it(monkeypatch, tmp_path):
     monkeypatch.setenv("TDLM_CACHE_DIR", str(tmp_path))
-    first = fused.load.__wrapped__()
+    monkeypatch.setattr(native, "load", native.load.__wrapped__)  # uncached for this test
+    first = fused.load()
     built = list(tmp_path.glob("fused_step-*.so"))
     assert len(built) == 1 and first.path == built[0] and not list(tmp_path.glob("*.partial"))
     stamp = built[0].stat().st_mtime_ns
-    second = fused.load.__wrapped__()
+    second = fused.load()
     assert second.path == built[0] and built[0].stat().st_mtime_ns == stamp
     assert langevin.fused_step_mismatch(second) is None
-    assert isinstance(second._step, ctypes._CFuncPtr)
 
 
 def test_fused_step_must_be_a_bool():

@@ -19,6 +19,7 @@ from typing import Any
 import torch
 from torch import Tensor
 
+from tdlm_lightning import native
 from tdlm_lightning.optim import fused
 from tdlm_lightning.optim.noise import NoisePlan, NoiseSource, plan_of
 from tdlm_lightning.optim.packing import FlatSpans, pack
@@ -379,7 +380,7 @@ class LangevinOptimizer(torch.optim.Optimizer):
 
     def _fused_kernel(self, wanted: bool | None) -> fused.FusedStep | None:
         """The checked one-pass CPU kernel when ``fused_step`` asks for it (None: where available)."""
-        if wanted is False or (wanted is None and (self._device.type != "cpu" or not fused.enabled_by_default())):
+        if wanted is False or (wanted is None and (self._device.type != "cpu" or not native.enabled())):
             return None
         if self._device.type != "cpu":
             raise ValueError(f"fused_step=True needs CPU parameters, got {self._device}")

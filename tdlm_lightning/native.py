@@ -1,0 +1,113 @@
+"""Small C kernels shipped as source, compiled on first use with the system C compiler.
+
+Used where a loop over the state in one pass beats a chain of torch kernels (each a full pass
+through memory) and can round exactly as they do, so the numbers stay those of the eager path.
+A library is compiled with ``$CC`` (else ``cc`` or ``gcc``) for this CPU (``-march=native``)
+into a cache directory, keyed by the source, the flags, the compiler and the CPU's feature
+flags (so a shared home directory on a heterogeneous cluster keeps one build per kind of
+node): ``$TDLM_CACHE_DIR``, else ``$XDG_CACHE_HOME/tdlm_lightning``, else
+``~/.cache/tdlm_lightning``. The file appears atomically, so parallel jobs may race for it. No
+compiler, or a failed build, gives None and one warning; callers then run the eager path.
+``TDLM_NATIVE=0`` turns every compiled kernel off where the caller does not insist on it.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import hashlib
+import os
+import shutil
+import subprocess
+import tempfile
+import warnings
+from functools import lru_cache
+from pathlib import Path
+from typing import NamedTuple
+
+__all__ = ["FLAGS", "Library", "build_error", "enabled", "load"]
+
+PACKAGE = Path(__file__).resolve().parent
+FLAGS = ("-O3", "-march=native", "-ffp-contract=off", "-fno-math-errno", "-fPIC", "-shared")
+"""No contraction of a*b+c beyond the kernels' explicit fma(): they round as torch's kernels do."""
+
+
+def enabled() -> bool:
+    """False when ``TDLM_NATIVE=0`` (or ``false``/``off``/``no``) is set: eager torch kernels everywhere."""
+    return os.environ.get("TDLM_NATIVE", "1").strip().lower() not in ("0", "false", "off", "no")
+
+
+def _cache_dir() -> Path:
+    if os.environ.get("TDLM_CACHE_DIR"):
+        return Path(os.environ["TDLM_CACHE_DIR"])
+    base = os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache"
+    return Path(base) / "tdlm_lightning"
+
+
+def _compiler() -> str | None:
+    return os.environ.get("CC") or shutil.which("cc") or shutil.which("gcc")
+
+
+def _cpu_flags() -> str:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith(("flags", "Features")):
+                return line
+    except OSError:
+        pass
+    return os.uname().machine
+
+
+def _build(source: Path, compiler: str) -> Path:
+    """Compile ``source`` (once per source, flags, compiler and CPU) and return the library's path."""
+    version = subprocess.run([compiler, "--version"], capture_output=True, text=True, timeout=60).stdout
+    key = hashlib.sha256("\0".join([source.read_text(), *FLAGS, version, _cpu_flags()]).encode()).hexdigest()[:16]
+    cache = _cache_dir()
+    library = cache / f"{source.stem}-{key}.so"
+    if library.exists():
+        return library
+    cache.mkdir(parents=True, exist_ok=True)
+    fd, partial = tempfile.mkstemp(dir=cache, prefix=library.name, suffix=".partial")
+    os.close(fd)
+    try:
+        done = subprocess.run([compiler, *FLAGS, "-o", partial, str(source), "-lm", "-lpthread"],
+                              capture_output=True, text=True, timeout=300)
+        if done.returncode != 0:
+            raise RuntimeError(f"{compiler} failed on {source}:\n{done.stderr.strip()}")
+        os.replace(partial, library)  # atomic: concurrent jobs never load half a file
+    finally:
+        if os.path.exists(partial):
+            os.unlink(partial)
+    return library
+
+
+class Library(NamedTuple):
+    """A loaded kernel library and the file it came from."""
+
+    handle: ctypes.CDLL
+    path: Path
+
+
+_ERRORS: dict[str, str] = {}
+
+
+@lru_cache(maxsize=None)
+def load(source: str) -> Library | None:
+    """The library built from ``source`` (a path relative to the package); None, with one warning,
+    when it cannot be built or loaded (`build_error` says why)."""
+    path = PACKAGE / source
+    compiler = _compiler()
+    try:
+        if compiler is None:
+            raise RuntimeError("no C compiler found (set CC, or install cc/gcc)")
+        library = _build(path, compiler)
+        return Library(ctypes.CDLL(str(library)), library)
+    except (OSError, RuntimeError, subprocess.SubprocessError) as error:
+        _ERRORS[source] = str(error)
+        warnings.warn(f"compiled kernel {source} unavailable, using the eager path (same numbers, slower): {error}",
+                      RuntimeWarning, stacklevel=3)
+        return None
+
+
+def build_error(source: str) -> str | None:
+    """Why `load(source)` returned None, if it did."""
+    return _ERRORS.get(source)
