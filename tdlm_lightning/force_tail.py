@@ -64,17 +64,16 @@ def tail_kernel_mismatch(kernel: TailKernel) -> str | None:
         for transposed in (False, True):
             O, M, N = 3, 37, 5
             r = torch.randn(O, M, N, generator=g, dtype=dtype)
-            th_storage = torch.rand(M, O, N, generator=g, dtype=dtype) * 2 - 1
-            th = th_storage.transpose(0, 1) if transposed else th_storage.reshape(O, M, N)
+            th_storage = torch.rand(M, O, N, generator=g, dtype=dtype) * 2 - 1  # read as [O, M, N]
             inverse = torch.tensor([0.7, 0.0, 3.1], dtype=dtype)
             results = []
-            for run in (eager_scale_and_derive_, kernel):
+            for compiled in (False, True):
                 rr, tt_storage = r.clone(), th_storage.clone()
                 tt = tt_storage.transpose(0, 1) if transposed else tt_storage.view(O, M, N)
-                if run is kernel:
+                if compiled:
                     kernel(rr, tt, inverse)
                 else:
-                    run(rr, tt, inverse, torch.full((), -1.0, dtype=dtype))
+                    eager_scale_and_derive_(rr, tt, inverse, torch.full((), -1.0, dtype=dtype))
                 results.append((rr, tt_storage))
             (r_eager, th_eager), (r_kernel, th_kernel) = results
             if not (torch.equal(r_eager, r_kernel) and torch.equal(th_eager, th_kernel)):
