@@ -231,21 +231,22 @@ def bench_matmul(machine: ThermalMachine, repeats: int) -> float:
 
 # ------------------------------------------------------------------- (c) the train.py path
 class _ChunkTimer(L.Callback):
-    """Wall time and MD steps from the start of training to the end of the last chunk."""
+    """Wall and main-thread CPU time, and MD steps, from the start of training to the end of the last chunk."""
 
     def on_train_start(self, trainer: L.Trainer, pl_module: ThermalMachine) -> None:
-        self.start, self.first_step = time.perf_counter(), pl_module.md_step
-        self.end, self.last_step, self.chunks = self.start, self.first_step, 0
+        self.start, self.start_cpu, self.first_step = time.perf_counter(), time.thread_time(), pl_module.md_step
+        self.end, self.end_cpu, self.last_step, self.chunks = self.start, self.start_cpu, self.first_step, 0
 
     def on_train_batch_end(self, trainer: L.Trainer, pl_module: ThermalMachine, *args: Any) -> None:
         _sync(pl_module.S.device)
-        self.end, self.last_step, self.chunks = time.perf_counter(), pl_module.md_step, self.chunks + 1
+        self.end, self.end_cpu = time.perf_counter(), time.thread_time()
+        self.last_step, self.chunks = pl_module.md_step, self.chunks + 1
 
 
-def bench_train_path(args: argparse.Namespace, steps: int) -> tuple[float, float, int]:
+def bench_train_path(args: argparse.Namespace, steps: int) -> tuple[float, float, float, int]:
     """Seconds per MD step of build_run/execute with a composed config (1 measurement per decade),
-    the share of that time spent outside `integrate` (Lightning and the observers), and the
-    number of chunks (each ends in a measurement)."""
+    wall and main-thread CPU, the share of the wall time spent outside `integrate` (Lightning and
+    the observers), and the number of chunks (each ends in a measurement)."""
     from hydra import compose, initialize_config_dir
 
     from tdlm_lightning.run import build_run, execute
@@ -275,8 +276,8 @@ def bench_train_path(args: argparse.Namespace, steps: int) -> tuple[float, float
 
         run.machine.integrate = timed_integrate  # the instance attribute shadows the method
         execute(run)
-    total = timer.end - timer.start
-    return total / max(timer.last_step - timer.first_step, 1), 1 - inside / total, timer.chunks
+    total, steps_run = timer.end - timer.start, max(timer.last_step - timer.first_step, 1)
+    return total / steps_run, (timer.end_cpu - timer.start_cpu) / steps_run, 1 - inside / total, timer.chunks
 
 
 # ------------------------------------------------------------------------------- report
@@ -341,19 +342,20 @@ def main(argv: list[str] | None = None) -> dict[str, float]:
     if "a" not in skip:
         results["a"] = bench_naive(make_machine(args), args.naive_steps)
     if "c" not in skip:
-        results["c"], outside, chunks = bench_train_path(args, args.train_steps)
+        results["c"], results["c_cpu"], outside, chunks = bench_train_path(args, args.train_steps)
     labels = {"a": "(a) naive autograd loop", "b": "(b) integrator, no Lightning", "c": "(c) train.py path"}
     for key in "abc":
         if key in results:
-            busy = f"; main thread busy {b_cpu * 1e6:.0f} us" if key == "b" else ""
+            busy = f"; main thread busy {results[key + '_cpu'] * 1e6:.0f} us" if key + "_cpu" in results else ""
             print(f"{labels[key]:32s} {1 / results[key]:10.1f} MD steps/s  {R / results[key]:12.1f} replica-steps/s"
                   f"  ({results[key] * 1e6:.0f} us/step{busy})")
     if "a" in results:
         print(f"(b)/(a) = {results['a'] / b:.1f}x")
     if "c" in results:
         per_chunk = outside * results["c"] * args.train_steps / chunks
-        print(f"(c)/(b) = {b / results['c']:.3f} over {args.train_steps} steps; of (c)'s time {outside:.1%} is outside "
-              f"integrate (Lightning and the observers: {per_chunk * 1e3:.1f} ms per measurement, {chunks} of them)")
+        print(f"(c)/(b) = {b / results['c']:.3f} over {args.train_steps} steps ({b_cpu / results['c_cpu']:.3f} in "
+              f"main-thread CPU time); of (c)'s time {outside:.1%} is outside integrate (Lightning and the "
+              f"observers: {per_chunk * 1e3:.1f} ms per measurement, {chunks} of them)")
     flops = matmul_flops(args.M, args.N, args.L, R, n_input=pixels)
     mm = bench_matmul(machine, max(args.steps // 4, 5))
     results["gflops"], results["matmul_gflops"] = flops / b / 1e9, flops / mm / 1e9

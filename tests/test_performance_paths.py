@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import importlib.util
 import math
+from pathlib import Path
 
 import pytest
 import torch
@@ -11,6 +13,8 @@ from torch.utils.flop_counter import FlopCounterMode
 from tdlm_lightning import bench
 from tdlm_lightning.hamiltonian import ForceBuffers, analytic_forces, autograd_forces, layer_energies
 from tdlm_lightning.optim import LangevinOptimizer, langevin, reflect_
+
+ROOT = Path(__file__).resolve().parents[1]
 
 
 def test_buffered_forces_are_bit_identical_to_fresh_ones_and_reuse_their_memory(make_state):
@@ -118,7 +122,7 @@ def test_naive_baseline_has_the_same_energy(make_state):
 def test_benchmark_runs_end_to_end_on_a_tiny_config(capsys):
     results = bench.main("--M 16 --N 3 --L 3 --replicas 2 --steps 4 --naive-steps 2 --threads 1".split())
     out = capsys.readouterr().out
-    for key in ("a", "b", "b_cpu", "c", "gflops", "matmul_gflops", "bytes_per_replica"):
+    for key in ("a", "b", "b_cpu", "c", "c_cpu", "gflops", "matmul_gflops", "bytes_per_replica"):
         assert math.isfinite(results[key]) and results[key] > 0, key
     assert "(b)/(a)" in out and "(c)/(b)" in out and "replica-steps/s" in out and "main thread busy" in out
     expected = "on" if langevin.verified_fused_step() is not None else "off"
@@ -131,3 +135,22 @@ def test_benchmark_runs_end_to_end_on_a_tiny_config(capsys):
 def test_bench_rejects_bad_sizes():
     with pytest.raises(SystemExit):
         bench.parse_args(["--L", "1"])
+
+
+def _compare_trees():
+    spec = importlib.util.spec_from_file_location("compare_trees", ROOT / "benchmarks" / "compare_trees.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+@pytest.mark.slow
+def test_the_tree_comparison_times_each_tree_in_its_own_process(capsys, tmp_path):
+    compare = _compare_trees()
+    ratio = compare.main(["--baseline", str(ROOT), "--rounds", "1", "--M", "12", "--N", "3", "--L", "3",
+                          "--replicas", "2", "--steps", "3"])
+    out = capsys.readouterr().out
+    assert ratio > 0 and "baseline" in out and "this tree" in out and "x" in out.splitlines()[-1]
+    with pytest.raises(SystemExit):
+        compare.main(["--baseline", str(tmp_path)])  # not a checkout: refused before any run
+    assert "no tdlm_lightning/bench.py" in capsys.readouterr().err
