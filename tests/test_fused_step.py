@@ -131,3 +131,28 @@ def test_the_library_is_built_once_per_cache_and_loads_from_it(monkeypatch, tmp_
 def test_fused_step_must_be_a_bool():
     with pytest.raises(ValueError, match="fused_step"):
         _optimizer([torch.nn.Parameter(torch.zeros(3))], "yes", dt=0.1, temperature=1.0, friction=1.0)
+
+
+@needs_fused_step
+def test_the_kernel_split_over_threads_gives_the_same_numbers():
+    """With two intra-op threads a large parameter is split over two kernel threads."""
+    assert fused.MIN_PER_THREAD * 2 < 300_000
+
+    def run(fused_step):
+        g = torch.Generator().manual_seed(2)
+        p = torch.nn.Parameter(torch.rand(300_001, generator=g) * 2 - 1)  # an odd split
+        opt = _optimizer([p], fused_step, dt=0.5, temperature=0.5, friction=1.0, bounds=(-1.0, 1.0),
+                         init_velocity="zero")
+        for _ in range(5):
+            p.grad = 4.0 * p.detach()
+            opt.step()
+        return p.detach(), opt.state[p]["velocity"]
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        eager, compiled = run(False), run(True)
+    finally:
+        torch.set_num_threads(threads)
+    assert torch.equal(eager[0], compiled[0]) and torch.equal(eager[1], compiled[1])
+    assert (compiled[1] != 0).all()  # from zero velocities: every element was updated, on both threads
