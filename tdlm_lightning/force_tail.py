@@ -10,7 +10,6 @@ and without it.
 from __future__ import annotations
 
 import ctypes
-import warnings
 from functools import lru_cache
 
 import torch
@@ -84,18 +83,7 @@ def tail_kernel_mismatch(kernel: TailKernel) -> str | None:
 @lru_cache(maxsize=1)
 def verified_tail_kernel() -> TailKernel | None:
     """The compiled tail if native kernels are on, it builds, and it matches the eager kernels bit for bit."""
-    if not native.enabled():
-        return None
-    library = native.load(SOURCE)
-    if library is None:
-        return None
-    kernel = TailKernel(library)
-    mismatch = tail_kernel_mismatch(kernel)
-    if mismatch is not None:
-        warnings.warn(f"compiled force tail {kernel.path} differs from the eager kernels ({mismatch}); "
-                      "the eager kernels run instead", RuntimeWarning, stacklevel=2)
-        return None
-    return kernel
+    return native.load_checked(SOURCE, TailKernel, tail_kernel_mismatch) if native.enabled() else None
 
 
 def scale_and_derive_(r: Tensor, th: Tensor, inverse: Tensor, minus_one: Tensor) -> None:

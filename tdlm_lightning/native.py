@@ -20,11 +20,12 @@ import shutil
 import subprocess
 import tempfile
 import warnings
+from collections.abc import Callable
 from functools import lru_cache
 from pathlib import Path
-from typing import NamedTuple
+from typing import NamedTuple, TypeVar
 
-__all__ = ["FLAGS", "Library", "build_error", "enabled", "load"]
+__all__ = ["FLAGS", "Library", "enabled", "load", "load_checked", "problem"]
 
 PACKAGE = Path(__file__).resolve().parent
 FLAGS = ("-O3", "-march=native", "-ffp-contract=off", "-fno-math-errno", "-fPIC", "-shared")
@@ -87,13 +88,14 @@ class Library(NamedTuple):
     path: Path
 
 
-_ERRORS: dict[str, str] = {}
+_PROBLEMS: dict[str, str] = {}
+Kernel = TypeVar("Kernel")
 
 
 @lru_cache(maxsize=None)
 def load(source: str) -> Library | None:
     """The library built from ``source`` (a path relative to the package); None, with one warning,
-    when it cannot be built or loaded (`build_error` says why)."""
+    when it cannot be built or loaded (`problem` says why)."""
     path = PACKAGE / source
     compiler = _compiler()
     try:
@@ -102,12 +104,29 @@ def load(source: str) -> Library | None:
         library = _build(path, compiler)
         return Library(ctypes.CDLL(str(library)), library)
     except (OSError, RuntimeError, subprocess.SubprocessError) as error:
-        _ERRORS[source] = str(error)
+        _PROBLEMS[source] = str(error)
         warnings.warn(f"compiled kernel {source} unavailable, using the eager path (same numbers, slower): {error}",
                       RuntimeWarning, stacklevel=3)
         return None
 
 
-def build_error(source: str) -> str | None:
-    """Why `load(source)` returned None, if it did."""
-    return _ERRORS.get(source)
+def load_checked(source: str, wrap: Callable[[Library], Kernel],
+                 mismatch: Callable[[Kernel], str | None]) -> Kernel | None:
+    """The kernel ``wrap`` makes of ``source``'s library, if it builds and ``mismatch`` (a probe run
+    against the eager torch path) finds no difference; else None, with one warning."""
+    library = load(source)
+    if library is None:
+        return None
+    kernel = wrap(library)
+    difference = mismatch(kernel)
+    if difference is not None:
+        _PROBLEMS[source] = f"{library.path} differs from the eager path ({difference})"
+        warnings.warn(f"compiled kernel {source} not used: {_PROBLEMS[source]}; the eager path runs instead",
+                      RuntimeWarning, stacklevel=3)
+        return None
+    return kernel
+
+
+def problem(source: str) -> str | None:
+    """Why `load` or `load_checked` gave None for ``source``, if it did."""
+    return _PROBLEMS.get(source)

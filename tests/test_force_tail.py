@@ -9,7 +9,7 @@ from tdlm_lightning import force_tail, native
 from tdlm_lightning.hamiltonian import ForceBuffers, analytic_forces
 
 needs_tail_kernel = pytest.mark.skipif(force_tail.verified_tail_kernel() is None,
-                                       reason=f"compiled force tail unavailable: {native.build_error('force_tail.c')}")
+                                       reason=f"compiled force tail unavailable: {native.problem(force_tail.SOURCE)}")
 
 
 def _forces(make_state, dtype, monkeypatch, compiled: bool, zero_layer: bool = False):

@@ -119,11 +119,11 @@ def test_without_a_compiler_the_eager_step_runs_and_asking_for_the_kernel_fails_
 def test_the_library_is_built_once_per_cache_and_loads_from_it(monkeypatch, tmp_path):
     monkeypatch.setenv("TDLM_CACHE_DIR", str(tmp_path))
     monkeypatch.setattr(native, "load", native.load.__wrapped__)  # uncached for this test
-    first = fused.load()
+    first = fused.FusedStep(native.load(fused.SOURCE))
     built = list(tmp_path.glob("fused_step-*.so"))
     assert len(built) == 1 and first.path == built[0] and not list(tmp_path.glob("*.partial"))
     stamp = built[0].stat().st_mtime_ns
-    second = fused.load()
+    second = fused.FusedStep(native.load(fused.SOURCE))
     assert second.path == built[0] and built[0].stat().st_mtime_ns == stamp
     assert langevin.fused_step_mismatch(second) is None
 

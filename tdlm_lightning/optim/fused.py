@@ -10,14 +10,13 @@ numbers bit for bit; `LangevinOptimizer` checks that on this machine before it u
 from __future__ import annotations
 
 import ctypes
-from pathlib import Path
 
 import torch
 from torch import Tensor
 
 from tdlm_lightning import native
 
-__all__ = ["FusedStep", "StepParams", "build_error", "load"]
+__all__ = ["SOURCE", "FusedStep", "StepParams"]
 
 SOURCE = "optim/fused_step.c"
 SCHEMES = {"baoa": 0, "paper": 1}
@@ -39,9 +38,9 @@ class StepParams(ctypes.Structure):
 class FusedStep:
     """The loaded kernel: one call advances a flat (x, v) pair by a whole Langevin step."""
 
-    def __init__(self, library: ctypes.CDLL, path: Path) -> None:
-        self.path = path
-        self._step = library.tdlm_langevin_step
+    def __init__(self, library: native.Library) -> None:
+        self.path = library.path
+        self._step = library.handle.tdlm_langevin_step
         self._step.restype = None
         self._step.argtypes = [ctypes.c_int, ctypes.c_void_p, ctypes.c_void_p, ctypes.c_void_p, ctypes.c_void_p,
                                ctypes.c_long, ctypes.POINTER(StepParams), ctypes.c_int]
@@ -60,14 +59,3 @@ class FusedStep:
         threads = max(1, min(torch.get_num_threads(), n // MIN_PER_THREAD))
         self._step(DTYPES[x.dtype], x.data_ptr(), v.data_ptr(), grad.data_ptr(),
                    None if noise is None else noise.data_ptr(), n, ctypes.byref(params), threads)
-
-
-def load() -> FusedStep | None:
-    """The kernel, compiled if need be; None (with one warning) when it cannot be built or loaded."""
-    library = native.load(SOURCE)
-    return None if library is None else FusedStep(library.handle, library.path)
-
-
-def build_error() -> str | None:
-    """Why `load` returned None, if it did."""
-    return native.build_error(SOURCE)

@@ -10,7 +10,6 @@ from __future__ import annotations
 import math
 import numbers
 import os
-import warnings
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from functools import lru_cache
@@ -255,28 +254,15 @@ def fused_step_mismatch(kernel: fused.FusedStep) -> str | None:
     return None
 
 
-_FUSED_PROBLEM: list[str] = []
-
-
 @lru_cache(maxsize=1)
 def verified_fused_step() -> fused.FusedStep | None:
     """The fused kernel if it builds and reproduces the eager step bit for bit here, else None (one warning)."""
-    kernel = fused.load()
-    if kernel is None:
-        _FUSED_PROBLEM.append(fused.build_error() or "it did not build")
-        return None
-    mismatch = fused_step_mismatch(kernel)
-    if mismatch is not None:
-        _FUSED_PROBLEM.append(f"{kernel.path} differs from the eager step ({mismatch})")
-        warnings.warn(f"fused Langevin step not used: {_FUSED_PROBLEM[-1]}; the eager step runs instead",
-                      RuntimeWarning, stacklevel=2)
-        return None
-    return kernel
+    return native.load_checked(fused.SOURCE, fused.FusedStep, fused_step_mismatch)
 
 
 def fused_step_problem() -> str | None:
     """Why `verified_fused_step` gave None, if it did."""
-    return _FUSED_PROBLEM[-1] if _FUSED_PROBLEM else None
+    return native.problem(fused.SOURCE)
 
 
 @dataclass
