@@ -47,6 +47,9 @@ class TdlmState(NamedTuple):
 CONSTANT_PIXEL_SHARE = 0.1
 """Split off the images' constant pixels when at least this share of them is constant."""
 
+PRODUCTS_NUMEL = 1 << 18
+"""On CPU the hidden layers' down-terms are formed in chunks of about this many numbers."""
+
 
 class ForceBuffers:
     """Preallocated gradients and per-layer temporaries for `analytic_forces` (no allocation per call).
@@ -69,6 +72,7 @@ class ForceBuffers:
         self.grads = TdlmState(*packed_empty_like(list(state)))  # back to back, as the machine packs its state
         self.th_in = torch.empty(M, R * N, **like)             # tanh fields of layer 1, [M, R, N] flat
         self.th_mid = torch.empty(J_mid.shape[0] * R, M, N, **like)
+        self.products = self._products_scratch(S, J_mid.shape[0])
         self.th_out = torch.empty(R, M, labels.shape[1], **like)
         self.r_out = torch.empty(R, M, labels.shape[1], **like)  # the last residual (S_L is not free)
         self.norms = torch.empty(n_hidden + 1, R, **like)       # E_l, layer-major
@@ -84,6 +88,18 @@ class ForceBuffers:
             self.grad_varying = torch.empty(R * N, self.varying.numel(), **like)
             self.bias = torch.empty(R * N, **like)              # sum_k c_k J_ik
             self.d_sum = torch.empty(R * N, **like)             # sum_mu d_mu,i
+
+    def _products_scratch(self, S: Tensor, n_mid: int) -> Tensor | None:
+        """Where the down-terms d J are formed before they are added (`add_batched_products_`): on
+        CPU whole layers, as many as fill PRODUCTS_NUMEL numbers (at least one: then the first
+        layer's tanh buffer, spent by then); None on other devices (one `baddbmm_` there)."""
+        if S.device.type != "cpu":
+            return None
+        R, M, N = S.shape[1:]
+        layers = max(1, min(n_mid, PRODUCTS_NUMEL // (R * M * N)))
+        if layers == 1:
+            return self.th_in.view(R, M, N)
+        return torch.empty(layers * R, M, N, dtype=S.dtype, device=S.device)
 
     @staticmethod
     def _key(state: TdlmState, images: Tensor, labels: Tensor) -> tuple:
@@ -168,9 +184,33 @@ def analytic_forces(
     torch.bmm(th_mid.transpose(1, 2), x_mid, out=grad_J_mid.view(n_mid * R, N, N))
     scale_and_derive_(r_out, th_out, inverse[-1], one)
     torch.bmm(th_out.transpose(1, 2), x_last, out=grad_J_out)
-    grad_S[:-1].view(n_mid * R, M, N).baddbmm_(th_mid, j_mid)
-    grad_S[-1].baddbmm_(th_out, J_out)
+    # The down-terms d J last: d_1 is spent, so its buffer may hold the products (ForceBuffers).
+    add_batched_products_(grad_S[:-1].view(n_mid * R, M, N), th_mid, j_mid, out.products)
+    add_batched_products_(grad_S[-1], th_out, J_out, out.products)
     return energies, out.grads
+
+
+def add_batched_products_(target: Tensor, a: Tensor, b: Tensor, scratch: Tensor | None) -> None:
+    """target += a @ b for [B, m, n] = [B, m, k] @ [B, k, n], as `baddbmm_` does.
+
+    With a `scratch` [b, m, n] (CPU), bmm into it and then add_, b batches at a time: MKL's
+    accumulating (beta = 1) product is slow for these thin matrices (at the issue's size 1.12
+    against 0.99 ms for the hidden layers, 127 against 42 us for the last; 28 against 17 us at
+    the default run's), and the two give the same numbers there. Without, `baddbmm_` itself.
+    """
+    if scratch is None:
+        target.baddbmm_(a, b)
+        return
+    if scratch.shape[1:] != target.shape[1:]:
+        raise ValueError(f"scratch of shape {list(scratch.shape)} cannot hold [{target.shape[1]}, "
+                         f"{target.shape[2]}] products")
+    per_chunk = scratch.shape[0]
+    if per_chunk >= target.shape[0]:
+        target.add_(torch.bmm(a, b, out=scratch[: target.shape[0]]))
+        return
+    for start in range(0, target.shape[0], per_chunk):
+        stop = min(start + per_chunk, target.shape[0])
+        target[start:stop].add_(torch.bmm(a[start:stop], b[start:stop], out=scratch[: stop - start]))
 
 
 def reference_layer_energies(state: TdlmState, images: Tensor, labels: Tensor) -> Tensor:

@@ -6,7 +6,15 @@ import numpy as np
 import pytest
 import torch
 
-from tdlm_lightning.hamiltonian import ForceBuffers, TdlmState, analytic_forces, autograd_forces, layer_energies
+from tdlm_lightning import hamiltonian
+from tdlm_lightning.hamiltonian import (
+    ForceBuffers,
+    TdlmState,
+    add_batched_products_,
+    analytic_forces,
+    autograd_forces,
+    layer_energies,
+)
 
 
 def numpy_energies(state: TdlmState, images, labels) -> np.ndarray:
@@ -33,8 +41,12 @@ def test_energy_matches_the_explicit_sums(make_state):
                                rtol=1e-12)
 
 
+@pytest.mark.parametrize("products_numel", [1 << 18, 1, 3 * 3 * 9 * 5])
 @pytest.mark.parametrize("depth", [2, 3, 6])
-def test_analytic_forces_agree_with_autograd_to_round_off(make_state, depth):
+def test_analytic_forces_agree_with_autograd_to_round_off(make_state, depth, products_numel, monkeypatch):
+    """With the down-terms formed all at once, one layer at a time in the first layer's spent
+    tanh buffer, and three layers at a time (4 = 3 + 1 at depth 6)."""
+    monkeypatch.setattr(hamiltonian, "PRODUCTS_NUMEL", products_numel)
     state, images, labels = make_state(depth=depth, replicas=3, n_train=9, width=5, n_input=13, seed=depth)
     e_analytic, g_analytic = analytic_forces(state, images, labels)
     e_auto, g_auto = autograd_forces(state, images, labels)
@@ -107,3 +119,25 @@ def test_forces_point_downhill(make_state):
     expected = eps * sum((g.flatten(1) if g.dim() == 3 else g.transpose(0, 1).flatten(1)).square().sum(1)
                          for g in grads)
     torch.testing.assert_close(drop, expected, rtol=1e-4, atol=0)
+
+
+@pytest.mark.parametrize("scratch_batches", [None, 1, 3, 8])
+def test_batched_products_are_added_chunk_by_chunk_as_baddbmm_does(scratch_batches):
+    """No scratch (baddbmm_), chunks of 1, 3 (ragged: 8 = 3 + 3 + 2) and all 8 batches give
+    baddbmm_'s sums; float64, so a skipped or doubled chunk shows as 1e-1, not 1e-15."""
+    g = torch.Generator().manual_seed(4)
+    target = torch.randn(8, 37, 5, generator=g, dtype=torch.float64)
+    a = torch.randn(8, 37, 3, generator=g, dtype=torch.float64)
+    b = torch.randn(8, 3, 5, generator=g, dtype=torch.float64)
+    expected = target.clone().baddbmm_(a, b)
+    scratch = None if scratch_batches is None else torch.full((scratch_batches, 37, 5), float("nan"),
+                                                              dtype=torch.float64)
+    add_batched_products_(target, a, b, scratch)
+    torch.testing.assert_close(target, expected, rtol=1e-13, atol=1e-13)
+
+
+def test_batched_products_refuse_a_scratch_of_another_shape():
+    target = torch.zeros(2, 4, 4)
+    with pytest.raises(ValueError, match="cannot hold \\[4, 4\\] products"):
+        add_batched_products_(target, torch.ones(2, 4, 1), torch.ones(2, 1, 4), torch.empty(2, 4, 3))
+    assert torch.equal(target, torch.zeros(2, 4, 4))

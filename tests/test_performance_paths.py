@@ -101,12 +101,13 @@ def test_integrate_allocates_nothing_that_persists_per_step():
     assert [p.grad.data_ptr() for p in machine.parameters()] == grads
 
 
-def test_matmul_flop_count_matches_torch_counter_on_the_autograd_reference(make_state):
-    # The counter does not see the analytic path's in-place baddbmm_, so count the products the
-    # autograd reference runs forward and backward: the analytic path does the same ones.
+@pytest.mark.parametrize("forces", [autograd_forces, analytic_forces])
+def test_matmul_flop_count_matches_torch_counter(make_state, forces):
+    # The autograd reference forward and backward, and the analytic path (its CPU down-terms
+    # are bmm's, which the counter sees; random images have no constant pixel to split off).
     state, images, labels = make_state(depth=5, replicas=3, n_train=7, width=4, n_input=9)
     with FlopCounterMode(display=False) as counter:
-        autograd_forces(state, images, labels)
+        forces(state, images, labels)
     assert counter.get_total_flops() == bench.matmul_flops(M=7, N=4, L=5, R=3, n_input=9)
 
 
