@@ -47,8 +47,8 @@ class TdlmState(NamedTuple):
 CONSTANT_PIXEL_SHARE = 0.1
 """Split off the images' constant pixels when at least this share of them is constant."""
 
-PRODUCTS_NUMEL = 1 << 18
-"""On CPU the hidden layers' down-terms are formed in chunks of about this many numbers."""
+PRODUCTS_MIN_LAYER = 1 << 16
+"""On CPU, layers of at least this many numbers (R*M*N) form their down-terms by bmm + add_."""
 
 
 class ForceBuffers:
@@ -72,7 +72,7 @@ class ForceBuffers:
         self.grads = TdlmState(*packed_empty_like(list(state)))  # back to back, as the machine packs its state
         self.th_in = torch.empty(M, R * N, **like)             # tanh fields of layer 1, [M, R, N] flat
         self.th_mid = torch.empty(J_mid.shape[0] * R, M, N, **like)
-        self.products = self._products_scratch(S, J_mid.shape[0])
+        self.products = self._products_scratch(S)
         self.th_out = torch.empty(R, M, labels.shape[1], **like)
         self.r_out = torch.empty(R, M, labels.shape[1], **like)  # the last residual (S_L is not free)
         self.norms = torch.empty(n_hidden + 1, R, **like)       # E_l, layer-major
@@ -89,17 +89,15 @@ class ForceBuffers:
             self.bias = torch.empty(R * N, **like)              # sum_k c_k J_ik
             self.d_sum = torch.empty(R * N, **like)             # sum_mu d_mu,i
 
-    def _products_scratch(self, S: Tensor, n_mid: int) -> Tensor | None:
-        """Where the down-terms d J are formed before they are added (`add_batched_products_`): on
-        CPU whole layers, as many as fill PRODUCTS_NUMEL numbers (at least one: then the first
-        layer's tanh buffer, spent by then); None on other devices (one `baddbmm_` there)."""
-        if S.device.type != "cpu":
-            return None
+    def _products_scratch(self, S: Tensor) -> Tensor | None:
+        """Where the down-terms d J are formed before they are added (`add_batched_products_`):
+        on CPU, for layers of at least PRODUCTS_MIN_LAYER numbers, the first layer's tanh buffer
+        (spent by then; one layer, so the products go one layer at a time); else None (one
+        `baddbmm_`, which is as fast for small layers and for CUDA)."""
         R, M, N = S.shape[1:]
-        layers = max(1, min(n_mid, PRODUCTS_NUMEL // (R * M * N)))
-        if layers == 1:
-            return self.th_in.view(R, M, N)
-        return torch.empty(layers * R, M, N, dtype=S.dtype, device=S.device)
+        if S.device.type != "cpu" or R * M * N < PRODUCTS_MIN_LAYER:
+            return None
+        return self.th_in.view(R, M, N)
 
     @staticmethod
     def _key(state: TdlmState, images: Tensor, labels: Tensor) -> tuple:
@@ -193,10 +191,10 @@ def analytic_forces(
 def add_batched_products_(target: Tensor, a: Tensor, b: Tensor, scratch: Tensor | None) -> None:
     """target += a @ b for [B, m, n] = [B, m, k] @ [B, k, n], as `baddbmm_` does.
 
-    With a `scratch` [b, m, n] (CPU), bmm into it and then add_, b batches at a time: MKL's
-    accumulating (beta = 1) product is slow for these thin matrices (at the issue's size 1.12
-    against 0.99 ms for the hidden layers, 127 against 42 us for the last; 28 against 17 us at
-    the default run's), and the two give the same numbers there. Without, `baddbmm_` itself.
+    With a `scratch` [b, m, n], bmm into it and then add_, b batches at a time: on CPU, MKL's
+    accumulating (beta = 1) product is slow for large thin matrices (at the issue's size 1.11
+    against 0.78 ms for the hidden layers in chunks of one layer, 127 against 42 us for the
+    last layer), with the same numbers there. Without, `baddbmm_` itself.
     """
     if scratch is None:
         target.baddbmm_(a, b)

@@ -41,12 +41,12 @@ def test_energy_matches_the_explicit_sums(make_state):
                                rtol=1e-12)
 
 
-@pytest.mark.parametrize("products_numel", [1 << 18, 1, 3 * 3 * 9 * 5])
+@pytest.mark.parametrize("products_min_layer", [1 << 62, 1])
 @pytest.mark.parametrize("depth", [2, 3, 6])
-def test_analytic_forces_agree_with_autograd_to_round_off(make_state, depth, products_numel, monkeypatch):
-    """With the down-terms formed all at once, one layer at a time in the first layer's spent
-    tanh buffer, and three layers at a time (4 = 3 + 1 at depth 6)."""
-    monkeypatch.setattr(hamiltonian, "PRODUCTS_NUMEL", products_numel)
+def test_analytic_forces_agree_with_autograd_to_round_off(make_state, depth, products_min_layer, monkeypatch):
+    """With the down-terms added by baddbmm_, and formed one layer at a time in the first layer's
+    spent tanh buffer (as for large layers on CPU)."""
+    monkeypatch.setattr(hamiltonian, "PRODUCTS_MIN_LAYER", products_min_layer)
     state, images, labels = make_state(depth=depth, replicas=3, n_train=9, width=5, n_input=13, seed=depth)
     e_analytic, g_analytic = analytic_forces(state, images, labels)
     e_auto, g_auto = autograd_forces(state, images, labels)

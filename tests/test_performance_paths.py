@@ -10,7 +10,7 @@ import pytest
 import torch
 from torch.utils.flop_counter import FlopCounterMode
 
-from tdlm_lightning import bench
+from tdlm_lightning import bench, hamiltonian
 from tdlm_lightning.hamiltonian import ForceBuffers, analytic_forces, autograd_forces, layer_energies
 from tdlm_lightning.optim import LangevinOptimizer, langevin, reflect_
 
@@ -102,9 +102,11 @@ def test_integrate_allocates_nothing_that_persists_per_step():
 
 
 @pytest.mark.parametrize("forces", [autograd_forces, analytic_forces])
-def test_matmul_flop_count_matches_torch_counter(make_state, forces):
-    # The autograd reference forward and backward, and the analytic path (its CPU down-terms
-    # are bmm's, which the counter sees; random images have no constant pixel to split off).
+def test_matmul_flop_count_matches_torch_counter(make_state, forces, monkeypatch):
+    # The autograd reference forward and backward, and the analytic path with its down-terms as
+    # bmm's (as for large layers; the counter does not see an in-place baddbmm_). Random images
+    # have no constant pixel to split off.
+    monkeypatch.setattr(hamiltonian, "PRODUCTS_MIN_LAYER", 1)
     state, images, labels = make_state(depth=5, replicas=3, n_train=7, width=4, n_input=9)
     with FlopCounterMode(display=False) as counter:
         forces(state, images, labels)
@@ -155,3 +157,12 @@ def test_the_tree_comparison_times_each_tree_in_its_own_process(capsys, tmp_path
     with pytest.raises(SystemExit):
         compare.main(["--baseline", str(tmp_path)])  # not a checkout: refused before any run
     assert "no tdlm_lightning/bench.py" in capsys.readouterr().err
+
+
+def test_the_force_path_comparison_interleaves_both_paths_in_one_process(capsys):
+    compare = _compare_trees()
+    ratio = compare.main(["--baseline", str(ROOT), "--force-path-only", "--rounds", "2", "--M", "12", "--N", "3",
+                          "--L", "3", "--replicas", "2", "--steps", "3"])
+    lines = capsys.readouterr().out.splitlines()
+    assert ratio > 0 and len(lines) == 5 and lines[-1].endswith(f"{ratio:.2f}x")
+    assert [line.split()[2] for line in lines[:4]] == ["baseline", "this", "baseline", "this"]
