@@ -203,9 +203,6 @@ def add_batched_products_(target: Tensor, a: Tensor, b: Tensor, scratch: Tensor 
         raise ValueError(f"scratch of shape {list(scratch.shape)} cannot hold [{target.shape[1]}, "
                          f"{target.shape[2]}] products")
     per_chunk = scratch.shape[0]
-    if per_chunk >= target.shape[0]:
-        target.add_(torch.bmm(a, b, out=scratch[: target.shape[0]]))
-        return
     for start in range(0, target.shape[0], per_chunk):
         stop = min(start + per_chunk, target.shape[0])
         target[start:stop].add_(torch.bmm(a[start:stop], b[start:stop], out=scratch[: stop - start]))

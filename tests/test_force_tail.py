@@ -8,8 +8,10 @@ import torch
 from tdlm_lightning import force_tail, native
 from tdlm_lightning.hamiltonian import ForceBuffers, analytic_forces
 
-needs_tail_kernel = pytest.mark.skipif(force_tail.verified_tail_kernel() is None,
-                                       reason=f"compiled force tail unavailable: {native.problem(force_tail.SOURCE)}")
+needs_tail_kernel = pytest.mark.skipif(
+    force_tail.verified_tail_kernel() is None,
+    reason="compiled force tail unavailable: "
+    + (native.problem(force_tail.SOURCE) or "" if native.enabled() else "turned off by TDLM_NATIVE"))
 
 
 def _forces(make_state, dtype, monkeypatch, compiled: bool, zero_layer: bool = False):

@@ -19,6 +19,7 @@ def _optimizer(params, fused_step, **kw):
 
 @needs_fused_step
 def test_the_kernel_is_used_by_default_on_cpu_unless_turned_off(monkeypatch):
+    monkeypatch.delenv("TDLM_NATIVE", raising=False)  # the suite may run with the kernels off
     p = torch.nn.Parameter(torch.zeros(10))
     assert _optimizer([p], None, dt=0.1, temperature=1.0, friction=1.0).uses_fused_step
     assert not _optimizer([p], False, dt=0.1, temperature=1.0, friction=1.0).uses_fused_step
@@ -98,6 +99,7 @@ def test_the_load_time_check_catches_a_kernel_that_rounds_or_reflects_differentl
 
 
 def test_without_a_compiler_the_eager_step_runs_and_asking_for_the_kernel_fails_clearly(monkeypatch, tmp_path):
+    monkeypatch.delenv("TDLM_NATIVE", raising=False)  # the suite may run with the kernels off
     monkeypatch.setenv("CC", str(tmp_path / "no-such-cc"))
     monkeypatch.setenv("TDLM_CACHE_DIR", str(tmp_path / "cache"))
     monkeypatch.setattr(native, "load", native.load.__wrapped__)  # uncached for this test

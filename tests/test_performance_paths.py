@@ -10,7 +10,7 @@ import pytest
 import torch
 from torch.utils.flop_counter import FlopCounterMode
 
-from tdlm_lightning import bench, hamiltonian
+from tdlm_lightning import bench, hamiltonian, native
 from tdlm_lightning.hamiltonian import ForceBuffers, analytic_forces, autograd_forces, layer_energies
 from tdlm_lightning.optim import LangevinOptimizer, langevin, reflect_
 
@@ -128,7 +128,7 @@ def test_benchmark_runs_end_to_end_on_a_tiny_config(capsys):
     for key in ("a", "b", "b_cpu", "c", "c_cpu", "gflops", "matmul_gflops", "bytes_per_replica"):
         assert math.isfinite(results[key]) and results[key] > 0, key
     assert "(b)/(a)" in out and "(c)/(b)" in out and "replica-steps/s" in out and "main thread busy" in out
-    expected = "on" if langevin.verified_fused_step() is not None else "off"
+    expected = "on" if native.enabled() and langevin.verified_fused_step() is not None else "off"
     assert f"fused CPU step: {expected}" in out
     # Held memory: state + velocity + force is the floor (3 numbers per degree of freedom).
     n_dof = 2 * 16 * 3 + 3 * 784 + 1 * 3 * 3 + 2 * 3
