@@ -92,8 +92,8 @@ class ForceBuffers:
     def _products_scratch(self, S: Tensor) -> Tensor | None:
         """Where the down-terms d J are formed before they are added (`add_batched_products_`):
         on CPU, for layers of at least PRODUCTS_MIN_LAYER numbers, the first layer's tanh buffer
-        (spent by then; one layer, so the products go one layer at a time); else None (one
-        `baddbmm_`, which is as fast for small layers and for CUDA)."""
+        (spent by then; one layer, so the products go one layer at a time); else None: one
+        `baddbmm_`, as fast for small layers (measured) and a single kernel on CUDA."""
         R, M, N = S.shape[1:]
         if S.device.type != "cpu" or R * M * N < PRODUCTS_MIN_LAYER:
             return None
