@@ -21,6 +21,7 @@ import torch
 from torch import Tensor, nn
 
 from tdlm_lightning import faults
+from tdlm_lightning.cuda_graph import GraphedSteps
 from tdlm_lightning.feedforward import accuracy
 from tdlm_lightning.hamiltonian import FORCE_PATHS, ForceBuffers, TdlmState
 from tdlm_lightning.optim import LangevinOptimizer
@@ -82,6 +83,7 @@ class ThermalMachine(L.LightningModule):
         self._force_fn = FORCE_PATHS[forces]
         self._cache: tuple[int, Tensor, TdlmState] | None = None
         self._force_buffers: ForceBuffers | None = None
+        self.graphed_steps: GraphedSteps | None = None  # replay blocks of steps from a CUDA graph
 
         generator = torch.Generator().manual_seed(seed)
         real = DTYPES[dtype]
@@ -200,11 +202,13 @@ class ThermalMachine(L.LightningModule):
         images, labels = (self.test_images, self.test_labels) if split == "test" else (self.images, self.labels)
         return {act: accuracy(self.state, images, labels, act) for act in ("sign", "tanh")}
 
-    def make_optimizer(self) -> LangevinOptimizer:
+    def make_optimizer(self, **options: Any) -> LangevinOptimizer:
+        """The Langevin integrator of this machine's dynamics; `options` go to LangevinOptimizer
+        (e.g. ``capturable=True``)."""
         hp = self.hparams
         return LangevinOptimizer(
             self.parameters(), dt=hp.dt, temperature=hp.temperature, friction=hp.friction, mass=hp.mass,
-            bounds=WALLS, scheme=hp.scheme, init_velocity=hp.init_velocity,
+            bounds=WALLS, scheme=hp.scheme, init_velocity=hp.init_velocity, **options,
         )
 
     def configure_optimizers(self) -> LangevinOptimizer:
@@ -216,24 +220,54 @@ class ThermalMachine(L.LightningModule):
 
         Inside Lightning the last step of the chunk goes through the LightningOptimizer wrapper,
         so `trainer.global_step` counts chunks; the others call the raw optimizer directly,
-        since the wrapper costs ~50 us per call. A signal (`interrupt_requested`) ends the chunk
-        early at a step boundary.
+        since the wrapper costs ~50 us per call. With `graphed_steps` set, whole blocks of steps
+        that fit before the chunk's last step are replayed from a CUDA graph. A signal
+        (`interrupt_requested`) ends the chunk early at a step (or block) boundary.
         """
         wrapped = self.optimizers() if optimizer is None else None
         raw = optimizer if optimizer is not None else wrapped.optimizer
+        left = n_steps
+        while left and not self.interrupt_requested:
+            block = self._graph_block(raw, left - (wrapped is not None))
+            if block:
+                self.graphed_steps.advance(self, raw)
+            else:
+                block = 1
+                self._eager_steps(1, wrapped if (wrapped is not None and left == 1) else raw)
+            left -= block
+
+    def _eager_steps(self, n_steps: int, optimizer: Any) -> None:
+        """n_steps plain MD steps, leaving the forces at the final state cached."""
         params = (self.S, self.J_in, self.J_mid, self.J_out)
-        for k in range(n_steps):
-            if self.interrupt_requested:
-                break
+        for _ in range(n_steps):
             if self.md_step == faults.KILL_AT_STEP:
                 faults.die()
             for p, g in zip(params, self.forces()[1]):
                 if p.grad is not g:  # the force buffers persist: usually already in place
                     p.grad = g
-            (wrapped if (wrapped is not None and k == n_steps - 1) else raw).step()
+            optimizer.step()
             self.md_step += 1
-        if n_steps:
-            self.forces()
+        self.forces()
+
+    def _graph_key(self, optimizer: torch.optim.Optimizer) -> tuple | None:
+        """What a captured block depends on: the optimizer's tensors and groups, and the force buffers."""
+        key = getattr(optimizer, "capture_key", lambda: None)()
+        buffers = self._force_buffers
+        return None if key is None or buffers is None else (key, id(buffers), buffers.key)
+
+    def _graph_block(self, optimizer: torch.optim.Optimizer, room: int) -> int:
+        """Steps the next graph block takes when one fits in `room` steps (and no fault is due in it), else 0."""
+        if self.graphed_steps is None:
+            return 0
+        self.forces()  # the force buffers are part of the key
+        block = self.graphed_steps.block(self._graph_key(optimizer))
+        due = faults.KILL_AT_STEP is not None and self.md_step <= faults.KILL_AT_STEP < self.md_step + block
+        return block if 0 < block <= room and not due else 0
+
+    def _restore_bookkeeping(self, md_step: int, forces: tuple[Tensor, TdlmState]) -> None:
+        """Set the MD step and the forces cached for it (after a graph replay or capture)."""
+        self.md_step = md_step
+        self._cache = (md_step, *forces)
 
     def next_event_step(self) -> int:
         """The next MD step any observer (a callback with `next_md_step`) or t_max asks for."""

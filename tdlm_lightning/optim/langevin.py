@@ -308,6 +308,9 @@ class LangevinOptimizer(torch.optim.Optimizer):
     numbers. ``fused_step=None`` (default) updates contiguous CPU float32/64 parameters with a
     compiled one-pass kernel where it builds and reproduces the eager step bit for bit
     (:mod:`~tdlm_lightning.optim.fused`); ``False`` never, ``True`` requires it.
+    ``capturable`` (default: on CUDA) makes every step the same sequence of device kernels, with
+    no host synchronisation and no worker thread, so that it can be captured in a CUDA graph
+    (:mod:`~tdlm_lightning.cuda_graph`): no fused kernel, no noise thread, the branch-free fold.
     """
 
     def __init__(
@@ -324,6 +327,7 @@ class LangevinOptimizer(torch.optim.Optimizer):
         foreach: bool | None = None,
         prefetch_noise: bool | None = None,
         fused_step: bool | None = None,
+        capturable: bool | None = None,
     ) -> None:
         if init_velocity not in INIT_VELOCITIES:
             raise ValueError(f"init_velocity must be one of {INIT_VELOCITIES}, got {init_velocity!r}")
@@ -333,6 +337,11 @@ class LangevinOptimizer(torch.optim.Optimizer):
             raise ValueError(f"prefetch_noise must be None, True or False, got {prefetch_noise!r}")
         if fused_step is not None and not isinstance(fused_step, bool):
             raise ValueError(f"fused_step must be None, True or False, got {fused_step!r}")
+        if capturable is not None and not isinstance(capturable, bool):
+            raise ValueError(f"capturable must be None, True or False, got {capturable!r}")
+        if capturable and (fused_step or prefetch_noise):
+            which = "fused_step" if fused_step else "prefetch_noise"
+            raise ValueError(f"capturable=True excludes {which}=True (a CUDA graph cannot capture it)")
         if generator is not None and not isinstance(generator, torch.Generator):
             raise ValueError(f"generator must be a torch.Generator or None, got {type(generator).__name__}")
         defaults = dict(dt=dt, temperature=temperature, friction=friction, mass=mass, bounds=bounds, scheme=scheme)
@@ -346,8 +355,9 @@ class LangevinOptimizer(torch.optim.Optimizer):
             generator.manual_seed(int(torch.randint(0, 2**62, ()).item()))
         elif generator.device != self._device:
             raise ValueError(f"generator is on {generator.device}, the params on {self._device}")
+        self.capturable = self._device.type == "cuda" if capturable is None else capturable
         if prefetch_noise is None:  # a worker thread pays off where another core is free
-            prefetch_noise = self._device.type == "cpu" and len(os.sched_getaffinity(0)) > 1
+            prefetch_noise = self._device.type == "cpu" and len(os.sched_getaffinity(0)) > 1 and not self.capturable
         self._noise = NoiseSource(generator, self._device, prefetch=prefetch_noise)
         self._prepared: _PreparedStep | None = None
         self._init_velocity = init_velocity
@@ -357,8 +367,8 @@ class LangevinOptimizer(torch.optim.Optimizer):
         self._spans = FlatSpans()
         self._parsed: dict[tuple, tuple[_Hyper, float, float]] = {}
         # On CPU a min/max pass (and its free host sync) lets the reflection be skipped when no
-        # coordinate left the box; on an accelerator the branch-free fold runs unconditionally.
-        self._check_box = self._device.type == "cpu"
+        # coordinate left the box; on an accelerator (or capturable) the branch-free fold runs always.
+        self._check_box = self._device.type == "cpu" and not self.capturable
         self._fused = self._fused_kernel(fused_step)
         self._fused_params: dict[tuple, fused.StepParams] = {}
         for group in self.param_groups:
@@ -366,7 +376,8 @@ class LangevinOptimizer(torch.optim.Optimizer):
 
     def _fused_kernel(self, wanted: bool | None) -> fused.FusedStep | None:
         """The checked one-pass CPU kernel when ``fused_step`` asks for it (None: where available)."""
-        if wanted is False or (wanted is None and (self._device.type != "cpu" or not native.enabled())):
+        if wanted is False or (wanted is None and (self._device.type != "cpu" or self.capturable
+                                                    or not native.enabled())):
             return None
         if self._device.type != "cpu":
             raise ValueError(f"fused_step=True needs CPU parameters, got {self._device}")
@@ -487,6 +498,12 @@ class LangevinOptimizer(torch.optim.Optimizer):
                     p.data_ptr(), p.dtype, p.shape, p.stride(), g.data_ptr(), g.dtype, g.shape, g.stride(),
                     None if v is None else (v.data_ptr(), v.shape, v.stride())))
         return tuple(key)
+
+    def capture_key(self) -> tuple | None:
+        """What a step captured in a CUDA graph depends on: `_step_key` and the noise buffers'
+        addresses; None when the step is not capturable or its key cannot be formed."""
+        key = self._step_key() if self.capturable else None
+        return None if key is None else (key, tuple(b.data_ptr() for b in self._noise.buffers()))
 
     def _prepare(self, key: tuple | None) -> _PreparedStep:
         """Validate every group and parameter (before the generator advances) and plan the noise."""

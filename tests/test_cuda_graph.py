@@ -1,0 +1,195 @@
+"""Graph-replayed MD blocks (`GraphedSteps`) give the eager trajectory, bit for bit, or fall back to it.
+
+No GPU here: the CUDA capture is stood in for by `graph_emulation.EmulatedGraphBackend`, which
+has a CUDA graph's semantics (Python runs only at capture, tensors are static, host reads during
+capture fail, the generator moves on at each replay). What only a GPU can show (that CUDA
+accepts the capture) is caught at run time by the fallback, tested here with a failing backend.
+"""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from graph_emulation import EmulatedGraphBackend, HostSyncDuringCapture
+
+from tdlm_lightning import bench, force_tail
+from tdlm_lightning.cuda_graph import WARMUP_STEPS, GraphedSteps
+from tdlm_lightning.optim import LangevinOptimizer
+
+CHUNKS = (3, 23, 1, 17, 40)  # blocks, remainders, a chunk too short for any block
+
+
+@pytest.fixture(autouse=True)
+def eager_force_tail(monkeypatch):
+    """The compiled force tail (CPU-only, as on CUDA) is a C call the emulation cannot record.
+
+    Left on, the check after capture catches it: the replay misses the tail, differs, and the
+    machine stays eager (the fallback test below shows the same with a deliberately wrong replay).
+    """
+    monkeypatch.setattr(force_tail, "verified_tail_kernel", lambda: None)
+
+
+def machine_and_optimizer(graph: GraphedSteps | None = None, device: str = "cpu"):
+    machine = bench.make_machine(bench.parse_args(f"--M 30 --N 4 --L 4 --replicas 2 --device {device}".split()))
+    machine.graphed_steps = graph
+    return machine, machine.make_optimizer(capturable=True, generator=torch.Generator(device).manual_seed(5))
+
+
+def trajectory(machine, optimizer, chunks=CHUNKS, spawn_after: int | None = None):
+    """Positions, velocities, cached energies and generator state after each chunk."""
+    seen = []
+    for i, n in enumerate(chunks):
+        machine.integrate(n, optimizer)
+        seen.append((machine.md_step, [p.detach().clone() for p in machine.parameters()],
+                     [optimizer.state[p]["velocity"].clone() for p in machine.parameters()],
+                     machine.energies().clone(), optimizer.generator.get_state()))
+        if i == spawn_after:
+            machine.spawn_replicas(2)
+            optimizer.resample_velocities()
+    return seen
+
+
+def assert_same(a, b):
+    assert len(a) == len(b)
+    for (step_a, x_a, v_a, e_a, g_a), (step_b, x_b, v_b, e_b, g_b) in zip(a, b):
+        assert step_a == step_b
+        assert all(torch.equal(s, t) for s, t in zip(x_a, x_b)), f"positions differ at step {step_a}"
+        assert all(torch.equal(s, t) for s, t in zip(v_a, v_b)), f"velocities differ at step {step_a}"
+        assert torch.equal(e_a, e_b), f"energies differ at step {step_a}"
+        assert torch.equal(g_a, g_b), f"generator state differs at step {step_a}"
+
+
+@pytest.mark.parametrize("spawn_after", [None, 1])
+def test_replayed_blocks_give_the_eager_trajectory_bit_for_bit(spawn_after):
+    eager = trajectory(*machine_and_optimizer(), spawn_after=spawn_after)
+    backend = EmulatedGraphBackend()
+    graph = GraphedSteps(5, backend)
+    graphed = trajectory(*machine_and_optimizer(graph), spawn_after=spawn_after)
+    assert_same(graphed, eager)
+    assert graph.problem is None
+    # 84 steps: the first capture (2 warm-up + 5 checked) in chunk 2, then replays; a spawn
+    # changes every tensor, so the graph is captured again.
+    assert graph.captures == (1 if spawn_after is None else 2)
+    assert backend.replays >= 8 + graph.captures  # one check replay per capture
+
+
+def test_a_block_never_takes_the_last_step_of_a_lightning_chunk(tiny_config, tmp_path):
+    """In train.py's path the chunk's last step goes through Lightning's optimizer wrapper."""
+    from tdlm_lightning.run import build_run, execute
+
+    runs = {}
+    for name, graph in (("eager", None), ("graphed", GraphedSteps(4, EmulatedGraphBackend()))):
+        run = build_run(tiny_config("t_max=2.0", "checkpoint.every_steps=0"), tmp_path / name)
+        run.machine.graphed_steps = graph
+        run.machine.configure_optimizers = lambda machine=run.machine: machine.make_optimizer(capturable=True)
+        execute(run)
+        runs[name] = run
+    eager, graphed = runs["eager"], runs["graphed"]
+    graph = graphed.machine.graphed_steps
+    assert graph.problem is None and graph.captures >= 1 and graph.backend.replays > graph.captures
+    assert graphed.trainer.global_step == eager.trainer.global_step
+    for p, q in zip(eager.machine.parameters(), graphed.machine.parameters()):
+        assert torch.equal(p, q)
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
+@pytest.mark.parametrize("spawn_after", [None, 1])
+def test_a_real_cuda_graph_gives_the_eager_trajectory(spawn_after):
+    """The same as the emulated test, with torch.cuda.CUDAGraph (never run yet: no GPU lent)."""
+    eager = trajectory(*machine_and_optimizer(device="cuda"), spawn_after=spawn_after)
+    graph = GraphedSteps(5)
+    graphed = trajectory(*machine_and_optimizer(graph, device="cuda"), spawn_after=spawn_after)
+    assert graph.problem is None, graph.problem
+    assert_same(graphed, eager)
+
+
+class FailingBackend(EmulatedGraphBackend):
+    def capture(self, run, generator):
+        raise RuntimeError("operation not permitted when stream is capturing")
+
+
+class WrongReplayBackend(EmulatedGraphBackend):
+    """Replays the recorded steps, then nudges one velocity: what a broken graph would do."""
+
+    def capture(self, run, generator):
+        replay = super().capture(run, generator)
+        velocity = next(iter(self.velocities))
+
+        def wrong() -> None:
+            replay()
+            velocity.view(-1)[0] += 1e-3
+
+        return wrong
+
+
+@pytest.mark.parametrize("backend, why", [(FailingBackend(), "capture failed"),
+                                          (WrongReplayBackend(), "differs from the eager steps")])
+def test_a_failed_capture_or_check_falls_back_to_the_eager_trajectory(backend, why):
+    eager = trajectory(*machine_and_optimizer())
+    graph = GraphedSteps(5, backend)
+    machine, optimizer = machine_and_optimizer(graph)
+    backend.velocities = [optimizer.state[p]["velocity"] for p in machine.parameters()]
+    with pytest.warns(UserWarning, match=why):
+        graphed = trajectory(machine, optimizer)
+    assert_same(graphed, eager)
+    assert why in graph.problem and graph.captures == 1
+    assert graph.block(machine._graph_key(optimizer)) == 0  # given up: no second capture
+
+
+def test_work_hidden_from_the_graph_is_caught_by_the_check(monkeypatch):
+    """A C call (the compiled force tail) is not in the recorded graph: the check must see it."""
+    monkeypatch.undo()  # the compiled force tail on again
+    if force_tail.verified_tail_kernel() is None:
+        pytest.skip("compiled force tail unavailable here")
+    eager = trajectory(*machine_and_optimizer())
+    graph = GraphedSteps(5, EmulatedGraphBackend())
+    with pytest.warns(UserWarning, match="differs from the eager steps"):
+        graphed = trajectory(*machine_and_optimizer(graph))
+    assert_same(graphed, eager)
+
+
+def test_a_non_capturable_optimizer_is_refused_before_capture():
+    graph = GraphedSteps(5, EmulatedGraphBackend())
+    machine, _ = machine_and_optimizer(graph)
+    optimizer = machine.make_optimizer(capturable=False, generator=torch.Generator().manual_seed(5))
+    with pytest.warns(UserWarning, match="not capturable"):
+        machine.integrate(20, optimizer)
+    assert graph.captures == 0 and machine.md_step == 20 and "not capturable" in graph.problem
+
+
+def test_only_the_capturable_step_survives_capture():
+    """The emulation refuses host reads, and the CPU step's box check is one: capturable=True drops it."""
+    x = torch.nn.Parameter(torch.zeros(70_000))
+    x.grad = torch.zeros_like(x)
+    for capturable in (False, True):
+        optimizer = LangevinOptimizer([x], dt=0.1, temperature=1.0, friction=1.0, bounds=(-1.0, 1.0),
+                                      fused_step=False, prefetch_noise=False, capturable=capturable)
+        optimizer.step()  # prepared outside the capture, as in GraphedSteps' warm-up
+        if not capturable:
+            with pytest.raises(HostSyncDuringCapture):
+                EmulatedGraphBackend().capture(optimizer.step, optimizer.generator)
+            continue
+        replay = EmulatedGraphBackend().capture(optimizer.step, optimizer.generator)
+        before = x.detach().clone()
+        replay()
+        assert not torch.equal(x, before)  # the replay moved the particles
+
+
+def test_capturable_excludes_what_a_graph_cannot_hold():
+    x = torch.nn.Parameter(torch.zeros(4))
+    for option in ("fused_step", "prefetch_noise"):
+        with pytest.raises(ValueError, match=f"capturable=True excludes {option}"):
+            LangevinOptimizer([x], dt=0.1, temperature=1.0, friction=1.0, capturable=True, **{option: True})
+    optimizer = LangevinOptimizer([x], dt=0.1, temperature=1.0, friction=1.0, capturable=True)
+    assert optimizer.capturable and not optimizer.uses_fused_step and optimizer.capture_key() is not None
+    assert LangevinOptimizer([x], dt=0.1, temperature=1.0, friction=1.0).capture_key() is None  # CPU default
+
+
+def test_block_sizes():
+    graph = GraphedSteps(7, EmulatedGraphBackend())
+    assert graph.block(("any",)) == WARMUP_STEPS + 7  # capture, check and the checked steps
+    with pytest.warns(UserWarning, match="not capturable"):
+        assert graph.block(None) == 0
+    assert graph.block(("any",)) == 0  # given up for good
+    with pytest.raises(ValueError, match="steps must be an integer >= 1"):
+        GraphedSteps(0)
