@@ -121,6 +121,9 @@ SCHEMA: dict[str, Key] = {
     "trainer.accelerator": Key("choice", "Lightning accelerator", choices=("cpu", "gpu", "cuda", "auto")),
     "trainer.devices": Key("int", "number of devices (the TDLM runs on one)", allowed="1", check=lambda x: x == 1),
     "trainer.enable_progress_bar": Key("bool", "show the MD-step progress bar"),
+    "trainer.cuda_graph_steps": Key("int", "on a GPU, replay blocks of this many MD steps from one CUDA graph, checked "
+                                    "bit for bit against eager steps first (0: eager steps only)", unit="MD steps",
+                                    allowed=">= 0, 0 with trainer.accelerator=cpu", check=_non_negative),
     "logger.tensorboard": Key("bool", "write TensorBoard event files to <run dir>/tensorboard"),
 }
 
@@ -213,6 +216,9 @@ def _check_cross_fields(v: dict[str, Any]) -> None:
         raise ConfigError("guard.kinetic_temperature_max", f"must be > guard.kinetic_temperature_min, got {high}")
     if v["data.source"] == "torchvision" and v["data.root"] is None:
         raise ConfigError("data.root", "must be set for data.source=torchvision")
+    if v["trainer.cuda_graph_steps"] and v["trainer.accelerator"] == "cpu":
+        raise ConfigError("trainer.cuda_graph_steps", f"must be 0 with trainer.accelerator=cpu (CUDA graphs need a "
+                                                      f"GPU), got {v['trainer.cuda_graph_steps']}")
     if v["alpha"] is not None and v["ln_alpha"] is not None:
         raise ConfigError("alpha", "give alpha or ln_alpha, not both")
 

@@ -25,6 +25,7 @@ from tdlm_lightning.callbacks.recorder import RunRecorder
 from tdlm_lightning.callbacks.replicas import ReplicaSpawner
 from tdlm_lightning.callbacks.training_monitor import TrainingMonitor
 from tdlm_lightning.config import ConfigError, resolve_storage_ratio, validate
+from tdlm_lightning.cuda_graph import GraphedSteps
 from tdlm_lightning.data import TdlmDataModule
 from tdlm_lightning.machine import ThermalMachine
 
@@ -124,6 +125,8 @@ def build_run(cfg: DictConfig, run_dir: str | Path) -> Run:
         scheme=dyn.scheme, init_velocity=dyn.init_velocity, forces=m.forces, t_max=cfg.t_max, dtype=m.dtype,
         seed=cfg.seed,
     )
+    if cfg.trainer.cuda_graph_steps:
+        machine.graphed_steps = GraphedSteps(cfg.trainer.cuda_graph_steps)
     recorder = RunRecorder(run_dir)
     checkpoint = MdCheckpoint(run_dir, cfg.checkpoint.every_steps, cfg.checkpoint.on_signal)
     callbacks = observers(cfg, recorder, checkpoint)

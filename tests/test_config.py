@@ -37,6 +37,8 @@ BAD = [
     ("ln_alpha=9", "ln_alpha"),  # N = 20 / e^9 < 1
     ("machine.width=1000000", "machine.width"),  # the state would not fit in memory
     ("seed=1.5", "seed"),
+    ("trainer.cuda_graph_steps=50", "trainer.cuda_graph_steps"),  # on CPU
+    ("trainer.cuda_graph_steps=-1", "trainer.cuda_graph_steps"),
 ]
 
 
