@@ -11,8 +11,9 @@ does the same work at every t and nothing is measured on most steps (measurement
 log-spaced: ~10 per decade, a few hundred in 5e7 steps).
 
 --tf32 lets the matrix products use TF32 tensor cores (the state stays float32).
---cuda-graph captures `--graph-steps` whole MD steps into one CUDA graph and replays it;
-it falls back to eager with a message if capture fails. Neither is tested.
+--cuda-graph replays blocks of `--graph-steps` MD steps from one CUDA graph (the library's
+`GraphedSteps`, as `trainer.cuda_graph_steps` in train.py): captured, checked bit for bit against
+eager steps, eager with a warning if either fails. Neither flag has run on a GPU yet.
 """
 
 from __future__ import annotations
@@ -24,38 +25,25 @@ import time
 import torch
 
 from tdlm_lightning import bench
+from tdlm_lightning.cuda_graph import WARMUP_STEPS, GraphedSteps
 
 PAPER_STEPS = 50_000_000
 
 
-def steady_rate(machine: bench.ThermalMachine, steps: int, graph_steps: int, cuda_graph: bool) -> tuple[float, str]:
-    """Steady-state MD steps per second (after a warm-up), and which path ran."""
+def steady_rate(machine: bench.ThermalMachine, steps: int, graph_steps: int) -> tuple[float, str]:
+    """Steady-state MD steps per second (after a warm-up, and the capture when graphed), and which path ran."""
     optimizer = machine.make_optimizer()
-    machine.integrate(20, optimizer)
-    step_fn, path = (lambda: machine.integrate(graph_steps, optimizer)), "eager"
-    if cuda_graph:
-        try:
-            graph = torch.cuda.CUDAGraph()
-            optimizer.generator.graphsafe_get_state()  # raises where the generator is not graph-safe
-            graph.register_generator_state(optimizer.generator)
-            stream = torch.cuda.Stream()
-            stream.wait_stream(torch.cuda.current_stream())
-            with torch.cuda.stream(stream):
-                machine.integrate(graph_steps, optimizer)  # warm-up on the side stream
-            torch.cuda.current_stream().wait_stream(stream)
-            with torch.cuda.graph(graph):
-                machine.integrate(graph_steps, optimizer)
-            step_fn, path = graph.replay, f"cuda graph of {graph_steps} steps"
-        except Exception as error:  # noqa: BLE001 - report and fall back to eager
-            print(f"CUDA graph capture failed ({type(error).__name__}: {error}); eager fallback")
-    repeats = max(steps // graph_steps, 1)
-    step_fn()
+    if graph_steps:
+        machine.graphed_steps = GraphedSteps(graph_steps)
+    machine.integrate(20 + (WARMUP_STEPS + graph_steps if graph_steps else 0), optimizer)
+    graph = machine.graphed_steps
+    path = "eager" if graph is None else (f"eager ({graph.problem})" if graph.problem
+                                          else f"cuda graph of {graph_steps} steps")
     torch.cuda.synchronize()
     start = time.perf_counter()
-    for _ in range(repeats):
-        step_fn()
+    machine.integrate(steps, optimizer)
     torch.cuda.synchronize()
-    return repeats * graph_steps / (time.perf_counter() - start), path
+    return steps / (time.perf_counter() - start), path
 
 
 def main() -> None:
@@ -77,7 +65,7 @@ def main() -> None:
             shape = bench.parse_args(f"--M 2000 --N {width} --L 10 --replicas {replicas} --device cuda".split())
             torch.cuda.reset_peak_memory_stats()
             machine = bench.make_machine(shape)
-            rate, path = steady_rate(machine, steps, min(args.graph_steps, steps), args.cuda_graph)
+            rate, path = steady_rate(machine, steps, min(args.graph_steps, steps) if args.cuda_graph else 0)
             row = {"M": 2000, "N": width, "L": 10, "replicas": replicas, "steps_per_s": rate,
                    "replica_steps_per_s": rate * replicas, "hours_for_5e7_steps": PAPER_STEPS / rate / 3600,
                    "peak_gb": torch.cuda.max_memory_allocated() / 1e9, "path": path}

@@ -31,6 +31,7 @@ import lightning as L
 import torch
 from torch import Tensor, nn
 
+from tdlm_lightning.cuda_graph import WARMUP_STEPS, GraphedSteps
 from tdlm_lightning.data import BinaryMnist, load_binary_mnist
 from tdlm_lightning.hamiltonian import TdlmState
 from tdlm_lightning.machine import DTYPES, WALLS, ThermalMachine
@@ -153,7 +154,8 @@ def bench_integrator(machine: ThermalMachine, steps: int) -> tuple[float, float,
     """Seconds per MD step of `integrate` with a standalone optimizer (wall and the calling thread's
     CPU), the bytes it holds by kind, and whether the fused CPU step ran."""
     optimizer = machine.make_optimizer()
-    machine.integrate(min(steps, 20), optimizer)  # warm-up: buffers, caches
+    graph = machine.graphed_steps  # its capture and check belong to the warm-up too
+    machine.integrate(min(steps, 20) + (0 if graph is None else WARMUP_STEPS + graph.steps), optimizer)
     seconds, cpu = _timed(lambda: machine.integrate(steps, optimizer), machine.S.device)
     return seconds / steps, cpu / steps, held_memory(machine, optimizer), optimizer.uses_fused_step
 
@@ -256,6 +258,7 @@ def bench_train_path(args: argparse.Namespace, steps: int) -> tuple[float, float
                  f"dynamics.temperature={TEMPERATURE}", f"dynamics.friction={FRICTION}", f"t_max={steps * DT}",
                  "observe.points_per_decade=1", "trainer.enable_progress_bar=false", "logger.tensorboard=false",
                  "checkpoint.every_steps=0", "checkpoint.on_signal=false",
+                 f"trainer.cuda_graph_steps={args.cuda_graph_steps}",
                  f"trainer.accelerator={'gpu' if args.device.startswith('cuda') else 'cpu'}"]
     with initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3"):
         cfg = compose(config_name="config", overrides=overrides)
@@ -310,12 +313,16 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--naive-steps", type=int, default=10, help="MD steps timed for (a)")
     parser.add_argument("--threads", type=int, default=None, help="torch intra-op threads (default: torch's)")
     parser.add_argument("--skip", default="", help="comma-separated paths to skip: a, c")
+    parser.add_argument("--cuda-graph-steps", type=int, default=0,
+                        help="(b) and (c) replay blocks of this many MD steps from a CUDA graph (GPU only; 0: off)")
     args = parser.parse_args(argv)
     for key in ("M", "N", "replicas", "steps", "train_steps", "naive_steps"):
         if getattr(args, key) < 1:
             parser.error(f"--{key.replace('_', '-')} must be >= 1, got {getattr(args, key)}")
     if args.L < 2:
         parser.error(f"--L must be >= 2, got {args.L}")
+    if args.cuda_graph_steps < 0 or (args.cuda_graph_steps and not args.device.startswith("cuda")):
+        parser.error(f"--cuda-graph-steps must be >= 0, and 0 without a CUDA --device, got {args.cuda_graph_steps}")
     return args
 
 
@@ -335,10 +342,16 @@ def main(argv: list[str] | None = None) -> dict[str, float]:
           f"{torch.get_num_threads()} threads; {n_dof} degrees of freedom per replica; {args.images} images, "
           f"layer-1 products over {pixels} of 784 pixels")
     results: dict[str, float] = {}
+    if args.cuda_graph_steps:
+        machine.graphed_steps = GraphedSteps(args.cuda_graph_steps)
     b, b_cpu, held, fused_step = bench_integrator(machine, args.steps)
     results["b"], results["b_cpu"] = b, b_cpu
     print(f"fused CPU step: {'on' if fused_step else 'off'}"
           + ("" if fused_step or machine.S.device.type != "cpu" else f" ({fused_step_problem() or 'turned off'})"))
+    if machine.graphed_steps is not None:
+        graph = machine.graphed_steps
+        print(f"CUDA graph of {graph.steps} MD steps in (b): "
+              + (f"not used ({graph.problem})" if graph.problem else f"{graph.captures} capture(s), checked"))
     if "a" not in skip:
         results["a"] = bench_naive(make_machine(args), args.naive_steps)
     if "c" not in skip:

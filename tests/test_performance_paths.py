@@ -138,6 +138,8 @@ def test_benchmark_runs_end_to_end_on_a_tiny_config(capsys):
 def test_bench_rejects_bad_sizes():
     with pytest.raises(SystemExit):
         bench.parse_args(["--L", "1"])
+    with pytest.raises(SystemExit):  # CUDA graphs need a GPU
+        bench.parse_args(["--device", "cpu", "--cuda-graph-steps", "5"])
 
 
 def _compare_trees():
