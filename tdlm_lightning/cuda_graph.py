@@ -14,9 +14,9 @@ Safe by construction and by check:
 - A graph is tied to the identity and layout of every tensor it touches (the caller's `key`);
   after a replica spawn, a checkpoint load or new hyper-parameters it is captured anew.
 - Right after each capture one replay is compared bit for bit with the same steps taken
-  eagerly from the same positions, velocities and generator state. On any difference, or any
-  failure to capture, a warning says why and the machine stays on eager steps. Either way the
-  trajectory is the eager one.
+  eagerly from the same positions, velocities and generator state. On any difference, or a
+  capture or that replay failing, a warning says why and the machine stays on eager steps.
+  Either way the trajectory is the eager one.
 """
 
 from __future__ import annotations
@@ -139,13 +139,19 @@ class GraphedSteps:
         tensors = _dynamic_tensors(machine, optimizer)
         start = [t.clone() for t in tensors]
         generator_state = optimizer.generator.get_state()
-        replay()
-        graphed = [t.clone() for t in tensors]
+        try:
+            replay()
+            graphed = [t.clone() for t in tensors]
+        except Exception as error:  # noqa: BLE001 - a failing replay falls back to eager
+            self._give_up(f"replay failed ({type(error).__name__}: {error})")
+            graphed = None
         for t, s in zip(tensors, start):
             t.copy_(s)
         optimizer.generator.set_state(generator_state)
         machine.invalidate_forces()
         machine._eager_steps(self.steps, optimizer)
+        if graphed is None:
+            return
         differing = [i for i, (g, t) in enumerate(zip(graphed, tensors)) if not torch.equal(g, t)]
         if differing:
             worst = max((graphed[i] - tensors[i]).abs().max().item() for i in differing)

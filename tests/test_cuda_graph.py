@@ -122,8 +122,22 @@ class WrongReplayBackend(EmulatedGraphBackend):
         return wrong
 
 
+class RaisingReplayBackend(EmulatedGraphBackend):
+    """Replays the recorded steps (the state moves), then fails."""
+
+    def capture(self, run, generator):
+        replay = super().capture(run, generator)
+
+        def failing() -> None:
+            replay()
+            raise RuntimeError("CUDA error: an illegal memory access was encountered")
+
+        return failing
+
+
 @pytest.mark.parametrize("backend, why", [(FailingBackend(), "capture failed"),
-                                          (WrongReplayBackend(), "differs from the eager steps")])
+                                          (WrongReplayBackend(), "differs from the eager steps"),
+                                          (RaisingReplayBackend(), "replay failed")])
 def test_a_failed_capture_or_check_falls_back_to_the_eager_trajectory(backend, why):
     eager = trajectory(*machine_and_optimizer())
     graph = GraphedSteps(5, backend)
