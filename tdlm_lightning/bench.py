@@ -173,7 +173,8 @@ def _held_by_kind(machine: ThermalMachine, optimizer: LangevinOptimizer) -> dict
         "force": list(buffers.grads),
         "noise": optimizer._noise.buffers(),
         "force temporaries": [t for name, t in scratch.items() if name not in IMAGE_COPIES],
-        "wall workspaces": [t for work in (*optimizer._work.values(), *optimizer._scratch.values()) for t in work],
+        "wall workspaces": [t for work in (*optimizer._work.values(), *optimizer._flat_work.values(),
+                                           *optimizer._scratch.values()) for t in work],
         "image copy": [t for name, t in scratch.items() if name in IMAGE_COPIES],
     }
 

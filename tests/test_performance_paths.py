@@ -29,23 +29,27 @@ def test_buffered_forces_are_bit_identical_to_fresh_ones_and_reuse_their_memory(
     assert [g.data_ptr() for g in g_buf] == pointers
 
 
-def test_box_check_skip_is_bit_identical_to_the_sync_free_fold():
-    # The CPU path skips the fold when every coordinate is inside; the CUDA path always folds.
+def test_box_check_skip_is_bit_identical_to_the_sync_free_fold(monkeypatch):
+    # The CPU eager path skips the fold when every coordinate is inside; the capturable (CUDA)
+    # path always folds, in passes of BRANCH_FREE_FOLD_CHUNK elements (here also 300: ragged).
     # Folding leaves interior values bit-for-bit unchanged, so the trajectories must be equal.
     # kT = 0.05 with dt = 0.1 makes ~1% of the walkers hit a wall each step (both branches run).
-    trajectories = []
-    for check in (True, False):
+    trajectories, held = [], []
+    for capturable, chunk in ((False, None), (True, langevin.BRANCH_FREE_FOLD_CHUNK), (True, 300)):
+        monkeypatch.setattr(langevin, "BRANCH_FREE_FOLD_CHUNK", chunk or langevin.BRANCH_FREE_FOLD_CHUNK)
         x = torch.nn.Parameter(torch.rand(2000, generator=torch.Generator().manual_seed(0)) * 2 - 1)
         opt = LangevinOptimizer([x], dt=0.1, temperature=0.05, friction=1.0, bounds=(-1.0, 1.0),
-                                generator=torch.Generator().manual_seed(1))
-        opt._check_box = check
+                                generator=torch.Generator().manual_seed(1), fused_step=False,
+                                prefetch_noise=False, capturable=capturable)
         for _ in range(50):
             x.grad = -2.0 * x.detach()  # U = -x^2 pushes walkers onto the walls
             opt.step()
         trajectories.append((x.detach().clone(), opt.state[x]["velocity"].clone()))
-    (x1, v1), (x2, v2) = trajectories
-    assert torch.equal(x1, x2) and torch.equal(v1, v2)
+        held.append(sum(t.numel() for work in opt._flat_work.values() for t in work))
+    (x1, v1), *others = trajectories
+    assert all(torch.equal(x1, x2) and torch.equal(v1, v2) for x2, v2 in others)
     assert x1.abs().max() < 1
+    assert held == [0, 3 * 2000, 3 * 300]  # the capturable fold's scratch: the chunk, not the tensor
 
 
 @pytest.mark.parametrize("chunk", [langevin.FOLD_CHUNK, 1000])

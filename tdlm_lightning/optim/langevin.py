@@ -145,6 +145,10 @@ BOX_CHECK_ROW = 128
 BOX_CHECK_MIN_ROWS = 512
 FOLD_CHUNK = 1 << 16
 """Elements folded per pass on CPU: the scratch of `reflect_once_` stays small (and in cache)."""
+BRANCH_FREE_FOLD_CHUNK = 1 << 22
+"""Elements per pass of the branch-free fold (CUDA, capturable) of a contiguous tensor: its three
+scratch buffers stay this size (48 MB in float32) instead of three copies of the state. Large
+enough that each pass is bandwidth-bound on a GPU rather than launch-bound."""
 
 
 def _reflect_outside_(x: Tensor, v: Tensor, low: float, high: float, scratch: tuple[Tensor, Tensor]) -> None:
@@ -363,6 +367,7 @@ class LangevinOptimizer(torch.optim.Optimizer):
         self._init_velocity = init_velocity
         self._foreach = self._device.type == "cuda" if foreach is None else foreach
         self._work: dict[Tensor, Workspace] = {}
+        self._flat_work: dict[tuple[torch.dtype, torch.device], Workspace] = {}
         self._scratch: dict[torch.dtype, tuple[Tensor, Tensor]] = {}
         self._spans = FlatSpans()
         self._parsed: dict[tuple, tuple[_Hyper, float, float]] = {}
@@ -472,6 +477,20 @@ class LangevinOptimizer(torch.optim.Optimizer):
         if scratch is None or scratch[0].numel() < need:
             scratch = self._scratch[x.dtype] = (torch.empty(need, dtype=x.dtype), torch.empty(need, dtype=x.dtype))
         return scratch
+
+    def _reflect_in_chunks_(self, x: Tensor, v: Tensor, low: float, high: float) -> None:
+        """The branch-free `reflect_` over contiguous x, v in passes of at most
+        `BRANCH_FREE_FOLD_CHUNK` elements, with one flat workspace per dtype and device
+        (elementwise, so the numbers are those of one pass)."""
+        key = (x.dtype, x.device)
+        work = self._flat_work.get(key)
+        if work is None or work[0].numel() < min(x.numel(), BRANCH_FREE_FOLD_CHUNK):
+            work = self._flat_work[key] = reflect_workspace(x.new_empty(min(x.numel(), BRANCH_FREE_FOLD_CHUNK)))
+        flat_x, flat_v, chunk = x.view(-1), v.view(-1), work[0].numel()
+        for start in range(0, flat_x.numel(), chunk):
+            xc = flat_x[start : start + chunk]
+            n = xc.numel()
+            reflect_(xc, flat_v[start : start + chunk], low, high, work=(work[0][:n], work[1][:n], work[2][:n]))
 
     def _workspace(self, p: Tensor) -> Workspace:
         work = self._work.get(p)
@@ -610,10 +629,12 @@ class LangevinOptimizer(torch.optim.Optimizer):
             if hyper.bounds is not None:
                 low, high = hyper.bounds
                 for x, v in zip(xs, vs):
-                    if self._check_box and x.is_contiguous() and v.is_contiguous():
+                    if not (x.is_contiguous() and v.is_contiguous()):
+                        reflect_(x, v, low, high, work=self._workspace(x))
+                    elif self._check_box:
                         _reflect_outside_(x, v, low, high, self._fold_scratch(x))
                     else:
-                        reflect_(x, v, low, high, work=self._workspace(x))
+                        self._reflect_in_chunks_(x, v, low, high)
 
         if hyper.scheme == "baoa":
             _add_(vs, grads, -hyper.dt / hyper.mass, foreach)
