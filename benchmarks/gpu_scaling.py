@@ -13,7 +13,9 @@ log-spaced: ~10 per decade, a few hundred in 5e7 steps).
 --tf32 lets the matrix products use TF32 tensor cores (the state stays float32).
 --cuda-graph replays blocks of `--graph-steps` MD steps from one CUDA graph (the library's
 `GraphedSteps`, as `trainer.cuda_graph_steps` in train.py): captured, checked bit for bit against
-eager steps, eager with a warning if either fails. Neither flag has run on a GPU yet.
+eager steps, eager with a warning if either fails; each row then also times eager steps on the
+same machine first (`eager_steps_per_s`, `graph_speedup`). Neither flag has run on a GPU yet;
+`benchmarks/gpu_check.sh` is the prepared device run.
 """
 
 from __future__ import annotations
@@ -65,10 +67,12 @@ def main() -> None:
             shape = bench.parse_args(f"--M 2000 --N {width} --L 10 --replicas {replicas} --device cuda".split())
             torch.cuda.reset_peak_memory_stats()
             machine = bench.make_machine(shape)
+            eager = steady_rate(machine, steps, 0)[0] if args.cuda_graph else None  # the baseline, same machine
             rate, path = steady_rate(machine, steps, min(args.graph_steps, steps) if args.cuda_graph else 0)
             row = {"M": 2000, "N": width, "L": 10, "replicas": replicas, "steps_per_s": rate,
                    "replica_steps_per_s": rate * replicas, "hours_for_5e7_steps": PAPER_STEPS / rate / 3600,
-                   "peak_gb": torch.cuda.max_memory_allocated() / 1e9, "path": path}
+                   "peak_gb": torch.cuda.max_memory_allocated() / 1e9, "path": path,
+                   **({} if eager is None else {"eager_steps_per_s": eager, "graph_speedup": rate / eager})}
             rows.append(row)
             print(json.dumps(row))
             del machine
