@@ -137,7 +137,12 @@ class GraphedSteps:
         """One replay against the same steps taken eagerly, bit for bit; the eager result is kept."""
         key = machine._graph_key(optimizer)  # after the warm-up, which made any missing buffer
         tensors = _dynamic_tensors(machine, optimizer)
-        start = [t.clone() for t in tensors]
+        try:
+            start = [t.clone() for t in tensors]
+        except torch.OutOfMemoryError as error:  # the check holds two copies of x and v for a moment
+            self._give_up(f"no memory for the check against eager steps ({error})")
+            machine._eager_steps(self.steps, optimizer)
+            return
         generator_state = optimizer.generator.get_state()
         try:
             replay()

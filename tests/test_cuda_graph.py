@@ -12,7 +12,7 @@ import pytest
 import torch
 from graph_emulation import EmulatedGraphBackend, HostSyncDuringCapture
 
-from tdlm_lightning import bench, force_tail
+from tdlm_lightning import bench, cuda_graph, force_tail
 from tdlm_lightning.cuda_graph import WARMUP_STEPS, GraphedSteps
 from tdlm_lightning.optim import LangevinOptimizer
 
@@ -103,6 +103,17 @@ def test_a_real_cuda_graph_gives_the_eager_trajectory(spawn_after):
     assert_same(graphed, eager)
 
 
+def test_train_py_wiring_on_a_machine_without_cuda(tiny_config, tmp_path):
+    """trainer.cuda_graph_steps with accelerator=auto on a CPU: wired, then eager with one warning."""
+    from tdlm_lightning.run import build_run, execute
+
+    run = build_run(tiny_config("trainer.accelerator=auto", "trainer.cuda_graph_steps=5"), tmp_path / "auto")
+    assert run.machine.graphed_steps.steps == 5
+    with pytest.warns(UserWarning, match="not capturable"):
+        execute(run)
+    assert run.machine.md_step == run.machine.total_steps and run.machine.graphed_steps.captures == 0
+
+
 class FailingBackend(EmulatedGraphBackend):
     def capture(self, run, generator):
         raise RuntimeError("operation not permitted when stream is capturing")
@@ -148,6 +159,19 @@ def test_a_failed_capture_or_check_falls_back_to_the_eager_trajectory(backend, w
     assert_same(graphed, eager)
     assert why in graph.problem and graph.captures == 1
     assert graph.block(machine._graph_key(optimizer)) == 0  # given up: no second capture
+
+
+def test_no_memory_for_the_check_falls_back_to_the_eager_trajectory(monkeypatch):
+    class NoMemory:
+        def clone(self):
+            raise torch.OutOfMemoryError("CUDA out of memory. Tried to allocate 20.00 GiB")
+
+    monkeypatch.setattr(cuda_graph, "_dynamic_tensors", lambda machine, optimizer: [NoMemory()])
+    eager = trajectory(*machine_and_optimizer())
+    graph = GraphedSteps(5, EmulatedGraphBackend())
+    with pytest.warns(UserWarning, match="no memory for the check"):
+        graphed = trajectory(*machine_and_optimizer(graph))
+    assert_same(graphed, eager)
 
 
 def test_work_hidden_from_the_graph_is_caught_by_the_check(monkeypatch):
