@@ -165,6 +165,18 @@ def test_the_tree_comparison_times_each_tree_in_its_own_process(capsys, tmp_path
     assert "no tdlm_lightning/bench.py" in capsys.readouterr().err
 
 
+def test_the_gpu_traffic_model_counts_at_least_what_an_update_must_move(capsys):
+    spec = importlib.util.spec_from_file_location("step_traffic", ROOT / "benchmarks" / "step_traffic.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    before = hamiltonian.PRODUCTS_MIN_LAYER
+    kernels, update_bytes, state_bytes = module.main("--M 12 --N 3 --L 4 --replicas 2".split())
+    assert hamiltonian.PRODUCTS_MIN_LAYER == before  # the CUDA kernel choices are undone
+    # An update reads x, v, the force and the noise and writes x and v: six state-sized passes at least.
+    assert kernels > 10 and update_bytes >= 6 * state_bytes
+    assert "bandwidth floor" in capsys.readouterr().out
+
+
 def test_the_force_path_comparison_interleaves_both_paths_in_one_process(capsys):
     compare = _compare_trees()
     ratio = compare.main(["--baseline", str(ROOT), "--force-path-only", "--rounds", "2", "--M", "12", "--N", "3",
