@@ -15,6 +15,7 @@ from collections.abc import Callable
 
 import torch
 from torch.utils._python_dispatch import TorchDispatchMode
+from torch.utils._pytree import tree_leaves
 
 aten = torch.ops.aten
 HOST_READS = {aten._local_scalar_dense.default, aten.equal.default, aten.is_nonzero.default,
@@ -25,12 +26,8 @@ class HostSyncDuringCapture(RuntimeError):
     """A tensor's value was read on the host while capturing."""
 
 
-def _tensors(value):
-    if isinstance(value, torch.Tensor):
-        return [value]
-    if isinstance(value, (list, tuple)):
-        return [t for v in value for t in _tensors(v)]
-    return []
+def _tensors(value: object) -> list[torch.Tensor]:
+    return [t for t in tree_leaves(value) if isinstance(t, torch.Tensor)]
 
 
 class _Recorder(TorchDispatchMode):
