@@ -102,9 +102,9 @@ class GraphedSteps:
             return 0
         return self.steps if (self._replay is not None and key == self._key) else WARMUP_STEPS + self.steps
 
-    def advance(self, machine: ThermalMachine, optimizer: torch.optim.Optimizer) -> None:
+    def advance(self, machine: ThermalMachine, optimizer: torch.optim.Optimizer, key: Hashable) -> None:
         """Take `block(key)` MD steps: one replay, or warm-up, capture, check and the checked steps."""
-        if self._replay is not None and machine._graph_key(optimizer) == self._key:
+        if self._replay is not None and key == self._key:
             self._replay()
             energies, grads = self._forces  # energies are fresh per step in eager code: so here too
             machine._restore_bookkeeping(machine.md_step + self.steps, (energies.clone(), grads))

@@ -228,9 +228,9 @@ class ThermalMachine(L.LightningModule):
         raw = optimizer if optimizer is not None else wrapped.optimizer
         left = n_steps
         while left and not self.interrupt_requested:
-            block = self._graph_block(raw, left - (wrapped is not None))
+            block, key = self._graph_block(raw, left - (wrapped is not None))
             if block:
-                self.graphed_steps.advance(self, raw)
+                self.graphed_steps.advance(self, raw, key)
             else:
                 block = 1
                 self._eager_steps(1, wrapped if (wrapped is not None and left == 1) else raw)
@@ -255,14 +255,16 @@ class ThermalMachine(L.LightningModule):
         buffers = self._force_buffers
         return None if key is None or buffers is None else (key, id(buffers), buffers.key)
 
-    def _graph_block(self, optimizer: torch.optim.Optimizer, room: int) -> int:
-        """Steps the next graph block takes when one fits in `room` steps (and no fault is due in it), else 0."""
+    def _graph_block(self, optimizer: torch.optim.Optimizer, room: int) -> tuple[int, tuple | None]:
+        """The steps the next graph block takes when one fits in `room` steps (and no fault is due
+        in it), else 0; and the graph key it was asked for."""
         if self.graphed_steps is None:
-            return 0
+            return 0, None
         self.forces()  # the force buffers are part of the key
-        block = self.graphed_steps.block(self._graph_key(optimizer))
+        key = self._graph_key(optimizer)
+        block = self.graphed_steps.block(key)
         due = faults.KILL_AT_STEP is not None and self.md_step <= faults.KILL_AT_STEP < self.md_step + block
-        return block if 0 < block <= room and not due else 0
+        return (block if 0 < block <= room and not due else 0), key
 
     def _restore_bookkeeping(self, md_step: int, forces: tuple[Tensor, TdlmState]) -> None:
         """Set the MD step and the forces cached for it (after a graph replay or capture)."""
