@@ -218,6 +218,8 @@ def test_capturable_excludes_what_a_graph_cannot_hold():
     for option in ("fused_step", "prefetch_noise"):
         with pytest.raises(ValueError, match=f"capturable=True excludes {option}"):
             LangevinOptimizer([x], dt=0.1, temperature=1.0, friction=1.0, capturable=True, **{option: True})
+    with pytest.raises(ValueError, match="capturable must be None, True or False"):
+        LangevinOptimizer([x], dt=0.1, temperature=1.0, friction=1.0, capturable="yes")
     optimizer = LangevinOptimizer([x], dt=0.1, temperature=1.0, friction=1.0, capturable=True)
     assert optimizer.capturable and not optimizer.uses_fused_step and optimizer.capture_key() is not None
     assert LangevinOptimizer([x], dt=0.1, temperature=1.0, friction=1.0).capture_key() is None  # CPU default
