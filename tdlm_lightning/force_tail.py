@@ -80,10 +80,16 @@ def tail_kernel_mismatch(kernel: TailKernel) -> str | None:
     return None
 
 
-@lru_cache(maxsize=1)
 def verified_tail_kernel() -> TailKernel | None:
-    """The compiled tail if native kernels are on, it builds, and it matches the eager kernels bit for bit."""
-    return native.load_checked(SOURCE, TailKernel, tail_kernel_mismatch) if native.enabled() else None
+    """The compiled tail if native kernels are on (read at each call, as the fused step reads it),
+    it builds, and it matches the eager kernels bit for bit."""
+    return _checked_tail_kernel() if native.enabled() else None
+
+
+@lru_cache(maxsize=1)
+def _checked_tail_kernel() -> TailKernel | None:
+    """Built, loaded and checked once per process."""
+    return native.load_checked(SOURCE, TailKernel, tail_kernel_mismatch)
 
 
 def scale_and_derive_(r: Tensor, th: Tensor, inverse: Tensor, minus_one: Tensor) -> None:

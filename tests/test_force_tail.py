@@ -73,5 +73,6 @@ def test_the_load_time_check_catches_a_tail_that_rounds_differently():
 
 
 def test_with_native_kernels_off_the_eager_tail_runs(monkeypatch):
+    force_tail.verified_tail_kernel()  # whatever an earlier call cached
     monkeypatch.setenv("TDLM_NATIVE", "0")
-    assert force_tail.verified_tail_kernel.__wrapped__() is None
+    assert force_tail.verified_tail_kernel() is None
