@@ -55,13 +55,15 @@ class TrafficCounter(TorchDispatchMode):
 
 @contextmanager
 def _cuda_kernels() -> Iterator[None]:
-    """The kernels CUDA runs: no compiled CPU force tail, the down-terms as one baddbmm_."""
-    saved = force_tail.verified_tail_kernel, hamiltonian.PRODUCTS_MIN_LAYER
-    force_tail.verified_tail_kernel, hamiltonian.PRODUCTS_MIN_LAYER = (lambda: None), 1 << 62
+    """The kernels CUDA runs: no compiled CPU force tail or marked-pixel gathers (the first layer's
+    GEMMs instead), the down-terms as one baddbmm_."""
+    saved = force_tail.verified_tail_kernel, hamiltonian.verified_marked_kernel, hamiltonian.PRODUCTS_MIN_LAYER
+    force_tail.verified_tail_kernel, hamiltonian.verified_marked_kernel = (lambda: None), (lambda: None)
+    hamiltonian.PRODUCTS_MIN_LAYER = 1 << 62
     try:
         yield
     finally:
-        force_tail.verified_tail_kernel, hamiltonian.PRODUCTS_MIN_LAYER = saved
+        force_tail.verified_tail_kernel, hamiltonian.verified_marked_kernel, hamiltonian.PRODUCTS_MIN_LAYER = saved
 
 
 def main(argv: list[str] | None = None) -> tuple[int, int, int]:

@@ -24,6 +24,7 @@ import torch
 from torch import Tensor
 
 from tdlm_lightning.force_tail import scale_and_derive_
+from tdlm_lightning.marked_pixels import MarkedPixels, verified_marked_kernel
 from tdlm_lightning.optim.packing import packed_empty_like
 
 
@@ -54,11 +55,16 @@ PRODUCTS_MIN_LAYER = 1 << 16
 class ForceBuffers:
     """Preallocated gradients and per-layer temporaries for `analytic_forces` (no allocation per call).
 
-    They also hold the images split into their varying and constant pixels: a pixel with the
-    same value c_k in every training image (MNIST's border: ~40% of the 784 for 0s and 1s)
-    contributes c_k J_ik to every field and c_k sum_mu d_mu,i to dE/dJ_ik, so the first layer's
-    two GEMMs run over the varying pixels only, plus a matrix-vector product and an outer
-    product. The sums are the same, only their order differs.
+    They also hold the images in the form the first layer's two products use:
+    - on CPU, for two-valued images whose rarer value is rare (binarised MNIST), the lists of
+      each image's marked pixels, for the compiled gathers of `marked_pixels` (a few times
+      faster than the GEMMs; float round-off apart from them, see that module);
+    - else, where enough pixels are constant, the images split into their varying and constant
+      pixels: a pixel with the same value c_k in every training image (MNIST's border: ~40% of
+      the 784 for 0s and 1s) contributes c_k J_ik to every field and c_k sum_mu d_mu,i to
+      dE/dJ_ik, so the GEMMs run over the varying pixels only, plus a matrix-vector product and
+      an outer product (the same sums in another order);
+    - else the images as they are.
 
     The gradients in `grads` are overwritten by every call that uses these buffers, so a caller
     that keeps the forces of an earlier state must copy them.
@@ -70,7 +76,12 @@ class ForceBuffers:
         like = dict(dtype=S.dtype, device=S.device)
         self.key = self._key(state, images, labels)
         self.grads = TdlmState(*packed_empty_like(list(state)))  # back to back, as the machine packs its state
-        self.th_in = torch.empty(M, R * N, **like)             # tanh fields of layer 1, [M, R, N] flat
+        constant = (images == images[:1]).all(dim=0)
+        self.marked = MarkedPixels.of(images, constant, R * N, verified_marked_kernel() if S.device.type == "cpu" else None)
+        if self.marked is None:
+            self.th_in = torch.empty(M, R * N, **like)         # tanh fields of layer 1, [M, R, N] flat
+        else:  # with the zero row and room the kernel's gathers of d need
+            self.th_in_storage, self.th_in = self.marked.source_rows(M, R * N, S.dtype)
         self.th_mid = torch.empty(J_mid.shape[0] * R, M, N, **like)
         self.products = self._products_scratch(S)
         self.th_out = torch.empty(R, M, labels.shape[1], **like)
@@ -78,9 +89,10 @@ class ForceBuffers:
         self.norms = torch.empty(n_hidden + 1, R, **like)       # E_l, layer-major
         self.inverse = torch.empty(n_hidden + 1, R, **like)
         self.minus_one = torch.full((), -1.0, **like)
-        constant = (images == images[:1]).all(dim=0)
-        self.varying: Tensor | None = None  # indices of the varying pixels, when split
-        if constant.sum() >= CONSTANT_PIXEL_SHARE * images.shape[1]:
+        self.varying: Tensor | None = None  # indices of the varying pixels, when split for the GEMMs
+        if self.marked is not None:
+            self.bias, self.d_sum, self.d_unmarked = (torch.empty(R * N, **like) for _ in range(3))
+        elif constant.sum() >= CONSTANT_PIXEL_SHARE * images.shape[1]:
             self.varying = (~constant).nonzero().squeeze(1)
             self.images_varying = images[:, self.varying].contiguous()
             self.constant_values = torch.where(constant, images[0], 0.0).to(**like)  # c_k, 0 where varying
@@ -112,6 +124,9 @@ class ForceBuffers:
     def first_layer_fields(self, J_in: Tensor, images: Tensor) -> Tensor:
         """S_0 J_1^T for all replicas, [M, R*N], written into `th_in`."""
         J = J_in.reshape(-1, J_in.shape[-1])
+        if self.marked is not None:
+            self.marked.fields(J, self.bias, self.th_in)
+            return self.th_in
         if self.varying is None:
             return torch.mm(images, J.T, out=self.th_in)
         torch.mv(J, self.constant_values, out=self.bias)
@@ -121,6 +136,9 @@ class ForceBuffers:
     def first_layer_weight_gradient(self, d: Tensor, images: Tensor) -> None:
         """d^T S_0, [R*N, N0], written into the dE/dJ_1 buffer; d is [M, R*N]."""
         grad = self.grads.J_in.view(d.shape[1], -1)
+        if self.marked is not None:
+            self.marked.weight_gradient(d, self.d_sum, self.d_unmarked, grad)
+            return
         if self.varying is None:
             torch.mm(d.T, images, out=grad)
             return

@@ -12,21 +12,26 @@ import pytest
 import torch
 from graph_emulation import EmulatedGraphBackend, HostSyncDuringCapture
 
-from tdlm_lightning import bench, cuda_graph, force_tail
+from tdlm_lightning import bench, cuda_graph, force_tail, hamiltonian, marked_pixels
 from tdlm_lightning.cuda_graph import WARMUP_STEPS, GraphedSteps
 from tdlm_lightning.optim import LangevinOptimizer
 
 CHUNKS = (3, 23, 1, 17, 40)  # blocks, remainders, a chunk too short for any block
 
 
-@pytest.fixture(autouse=True)
-def eager_force_tail(monkeypatch):
-    """The compiled force tail (CPU-only, as on CUDA) is a C call the emulation cannot record.
+_tail_kernel = force_tail.verified_tail_kernel
 
-    Left on, the check after capture catches it: the replay misses the tail, differs, and the
+
+@pytest.fixture(autouse=True)
+def eager_force_kernels(monkeypatch):
+    """The compiled force tail and marked-pixel gathers (CPU-only; CUDA runs neither) are C calls
+    the emulation cannot record.
+
+    Left on, the check after capture catches them: the replay misses their work, differs, and the
     machine stays eager (the fallback test below shows the same with a deliberately wrong replay).
     """
     monkeypatch.setattr(force_tail, "verified_tail_kernel", lambda: None)
+    monkeypatch.setattr(hamiltonian, "verified_marked_kernel", lambda: None)
 
 
 def machine_and_optimizer(graph: GraphedSteps | None = None, device: str = "cpu"):
@@ -174,11 +179,17 @@ def test_no_memory_for_the_check_falls_back_to_the_eager_trajectory(monkeypatch)
     assert_same(graphed, eager)
 
 
-def test_work_hidden_from_the_graph_is_caught_by_the_check(monkeypatch):
-    """A C call (the compiled force tail) is not in the recorded graph: the check must see it."""
-    monkeypatch.undo()  # the compiled force tail on again
-    if force_tail.verified_tail_kernel() is None:
-        pytest.skip("compiled force tail unavailable here")
+@pytest.mark.parametrize("kernel", ["force tail", "marked-pixel gathers"])
+def test_work_hidden_from_the_graph_is_caught_by_the_check(monkeypatch, kernel):
+    """A C call (a compiled force kernel) is not in the recorded graph: the check must see it."""
+    if kernel == "force tail":
+        monkeypatch.setattr(force_tail, "verified_tail_kernel", _tail_kernel)
+        compiled = force_tail.verified_tail_kernel()
+    else:
+        monkeypatch.setattr(hamiltonian, "verified_marked_kernel", marked_pixels.verified_marked_kernel)
+        compiled = hamiltonian.verified_marked_kernel()
+    if compiled is None:
+        pytest.skip(f"compiled {kernel} unavailable here")
     eager = trajectory(*machine_and_optimizer())
     graph = GraphedSteps(5, EmulatedGraphBackend())
     with pytest.warns(UserWarning, match="differs from the eager steps"):

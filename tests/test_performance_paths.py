@@ -169,9 +169,10 @@ def test_the_gpu_traffic_model_counts_at_least_what_an_update_must_move(capsys):
     spec = importlib.util.spec_from_file_location("step_traffic", ROOT / "benchmarks" / "step_traffic.py")
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
-    before = hamiltonian.PRODUCTS_MIN_LAYER
+    before = hamiltonian.PRODUCTS_MIN_LAYER, hamiltonian.verified_marked_kernel
     kernels, update_bytes, state_bytes = module.main("--M 12 --N 3 --L 4 --replicas 2".split())
-    assert hamiltonian.PRODUCTS_MIN_LAYER == before  # the CUDA kernel choices are undone
+    # The CUDA kernel choices are undone.
+    assert (hamiltonian.PRODUCTS_MIN_LAYER, hamiltonian.verified_marked_kernel) == before
     # An update reads x, v, the force and the noise and writes x and v: six state-sized passes at least.
     assert kernels > 10 and update_bytes >= 6 * state_bytes
     assert "bandwidth floor" in capsys.readouterr().out
