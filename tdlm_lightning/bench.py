@@ -33,7 +33,7 @@ from torch import Tensor, nn
 
 from tdlm_lightning.cuda_graph import WARMUP_STEPS, GraphedSteps
 from tdlm_lightning.data import BinaryMnist, load_binary_mnist
-from tdlm_lightning.hamiltonian import TdlmState
+from tdlm_lightning.hamiltonian import ForceBuffers, TdlmState
 from tdlm_lightning.machine import DTYPES, WALLS, ThermalMachine
 from tdlm_lightning.optim import LangevinOptimizer
 from tdlm_lightning.optim.langevin import fused_step_problem
@@ -167,15 +167,18 @@ def _held_by_kind(machine: ThermalMachine, optimizer: LangevinOptimizer) -> dict
     """Every tensor the MD loop keeps alive between steps, by what it is for."""
     buffers = machine._force_workspace(machine.state)
     scratch = {name: t for name, t in vars(buffers).items() if isinstance(t, Tensor)}
+    marked = buffers.marked
     return {
         "state": list(machine.state),
         "velocity": [optimizer.state[p]["velocity"] for p in machine.parameters()],
         "force": list(buffers.grads),
         "noise": optimizer._noise.buffers(),
-        "force temporaries": [t for name, t in scratch.items() if name not in IMAGE_COPIES],
+        "force temporaries": [t for name, t in scratch.items() if name not in IMAGE_COPIES]
+        + ([] if marked is None else marked.scratch_tensors()),
         "wall workspaces": [t for work in (*optimizer._work.values(), *optimizer._flat_work.values(),
                                            *optimizer._scratch.values()) for t in work],
-        "image copy": [t for name, t in scratch.items() if name in IMAGE_COPIES],
+        "image copy": [t for name, t in scratch.items() if name in IMAGE_COPIES]
+        + ([] if marked is None else marked.list_tensors()),
     }
 
 
@@ -204,26 +207,48 @@ def matmul_flops(M: int, N: int, L: int, R: int, n_input: int = 784, n_output: i
     return 2 * R * M * (2 * n_input * N + 3 * (L - 2) * N * N + 3 * n_output * N)
 
 
-def first_layer_pixels(machine: ThermalMachine) -> int:
-    """How many pixels the first layer's GEMMs run over (784 unless constant ones are split off)."""
+def first_layer_form(machine: ThermalMachine) -> str:
+    """How the first layer's two products run, in words."""
     buffers = machine._force_workspace(machine.state)
-    return machine.images.shape[1] if buffers.varying is None else buffers.varying.numel()
+    if buffers.marked is not None:
+        return (f"layer-1 products as gathers over the marked pixels "
+                f"({buffers.marked.marks / machine.images.shape[0]:.0f} per image)")
+    pixels = machine.images.shape[1] if buffers.varying is None else buffers.varying.numel()
+    return f"layer-1 products as GEMMs over {pixels} of 784 pixels"
 
 
-def bench_matmul(machine: ThermalMachine, repeats: int) -> float:
-    """Seconds of the force's matrix products alone (same shapes, same calls), per step."""
+def force_product_flops(machine: ThermalMachine) -> int:
+    """FLOPs of one force evaluation's products as they run: `matmul_flops`, with layer 1 over the
+    pixels its GEMMs multiply, or, for the marked-pixel gathers, one addition per mark and column each
+    way (the small bias and constant-pixel terms left out either way)."""
+    buffers = machine._force_workspace(machine.state)
+    n_hidden, R, M, N = machine.S.shape
+    if buffers.marked is not None:
+        return matmul_flops(M, N, n_hidden + 1, R, n_input=0) + 2 * buffers.marked.marks * R * N
+    pixels = machine.images.shape[1] if buffers.varying is None else buffers.varying.numel()
+    return matmul_flops(M, N, n_hidden + 1, R, n_input=pixels)
+
+
+def bench_products(machine: ThermalMachine, repeats: int, dense: bool = False) -> float:
+    """Seconds per step of the force's products alone: the first layer's two as the force calls them
+    (on buffers of their own, so the machine's cached forces stay), or with ``dense`` as plain GEMMs
+    over all the pixels; and the hidden and last layers' three batched products each."""
     S, J_in, J_mid, J_out = machine.state
     n_hidden, R, M, N = S.shape
-    buffers = machine._force_workspace(machine.state)
-    images = machine.images if buffers.varying is None else buffers.images_varying
-    j_in = torch.randn(R * N, images.shape[1], dtype=S.dtype, device=S.device)
-    d_in = torch.randn(M, R * N, dtype=S.dtype, device=S.device)
+    buffers = ForceBuffers(machine.state, machine.images, machine.labels)
+    j_in = torch.randn(R * N, machine.images.shape[1], dtype=S.dtype, device=S.device)
+    buffers.th_in.uniform_(-1, 1)  # the d of dE/dJ_1
+    d_in = buffers.th_in
     x_mid, j_mid = S[:-1].reshape(-1, M, N).detach(), J_mid.reshape(-1, N, N).detach()
     x_last, j_out = S[-1].detach(), J_out.detach()
 
     def products() -> None:
-        torch.mm(images, j_in.T)
-        torch.mm(d_in.T, images)
+        if dense:
+            torch.mm(machine.images, j_in.T)
+            torch.mm(d_in.T, machine.images)
+        else:
+            buffers.first_layer_fields(j_in, machine.images)
+            buffers.first_layer_weight_gradient(d_in, machine.images)
         for _ in range(3):
             torch.bmm(x_mid, j_mid)
             torch.bmm(x_last, j_out.transpose(1, 2))
@@ -338,10 +363,9 @@ def main(argv: list[str] | None = None) -> dict[str, float]:
     R = machine.n_total
     n_dof = sum(t.numel() for t in machine.state) // R
     elsize = machine.S.element_size()
-    pixels = first_layer_pixels(machine)
     print(f"config: M={args.M} N={args.N} L={args.L} replicas={R} {args.dtype} on {args.device}, "
           f"{torch.get_num_threads()} threads; {n_dof} degrees of freedom per replica; {args.images} images, "
-          f"layer-1 products over {pixels} of 784 pixels")
+          f"{first_layer_form(machine)}")
     results: dict[str, float] = {}
     if args.cuda_graph_steps:
         machine.graphed_steps = GraphedSteps(args.cuda_graph_steps)
@@ -370,13 +394,17 @@ def main(argv: list[str] | None = None) -> dict[str, float]:
         print(f"(c)/(b) = {b / results['c']:.3f} over {args.train_steps} steps ({b_cpu / results['c_cpu']:.3f} in "
               f"main-thread CPU time); of (c)'s time {outside:.1%} is outside integrate (Lightning and the "
               f"observers: {per_chunk * 1e3:.1f} ms per measurement, {chunks} of them)")
-    flops = matmul_flops(args.M, args.N, args.L, R, n_input=pixels)
-    mm = bench_matmul(machine, max(args.steps // 4, 5))
-    results["gflops"], results["matmul_gflops"] = flops / b / 1e9, flops / mm / 1e9
-    all_pixels = matmul_flops(args.M, args.N, args.L, R)
+    flops, repeats = force_product_flops(machine), max(args.steps // 4, 5)
+    results["gflops"], results["matmul_gflops"] = flops / b / 1e9, flops / bench_products(machine, repeats) / 1e9
+    dense = matmul_flops(args.M, args.N, args.L, R)
+    results["dense_gflops"], results["dense_matmul_gflops"] = dense / b / 1e9, dense / bench_products(
+        machine, repeats, dense=True) / 1e9
     print(f"achieved {results['gflops']:.1f} GFLOP/s in (b) vs {results['matmul_gflops']:.1f} GFLOP/s for the same "
-          f"matrix products alone ({flops / 1e6:.1f} MFLOP per step; {all_pixels / 1e6:.1f} with all 784 pixels): "
+          f"products alone ({flops / 1e6:.1f} MFLOP per step as they run): "
           f"{results['gflops'] / results['matmul_gflops']:.0%}")
+    print(f"dense-equivalent: {dense / 1e6:.1f} MFLOP per step (layer 1 as GEMMs over all 784 pixels) in (b)'s time "
+          f"= {results['dense_gflops']:.1f} GFLOP/s vs {results['dense_matmul_gflops']:.1f} GFLOP/s for those GEMMs "
+          f"alone: {results['dense_gflops'] / results['dense_matmul_gflops']:.0%}")
     report_memory(held, R, n_dof * elsize, args.M * args.N * elsize)
     results["bytes_per_replica"] = sum(held.values()) / R
     if machine.S.device.type == "cuda":
