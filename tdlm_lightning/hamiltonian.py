@@ -77,7 +77,8 @@ class ForceBuffers:
         self.key = self._key(state, images, labels)
         self.grads = TdlmState(*packed_empty_like(list(state)))  # back to back, as the machine packs its state
         constant = (images == images[:1]).all(dim=0)
-        self.marked = MarkedPixels.of(images, constant, R * N, verified_marked_kernel() if S.device.type == "cpu" else None)
+        kernel = verified_marked_kernel() if S.device.type == "cpu" else None
+        self.marked = MarkedPixels.of(images, constant, R * N, kernel)
         if self.marked is None:
             self.th_in = torch.empty(M, R * N, **like)         # tanh fields of layer 1, [M, R, N] flat
         else:  # with the zero row and room the kernel's gathers of d need

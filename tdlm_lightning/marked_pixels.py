@@ -38,17 +38,29 @@ MAX_MARKED_SHARE = 0.35
 
 
 class MarkLists(NamedTuple):
-    """Index lists grouped for the kernel: group g's lists are idx[start[g] * G : start[g + 1] * G],
-    one index per row of the group at each position, padded with the zero row's index; rows[g * G + r]
-    is the output row of slot r (-1 for an empty slot)."""
+    """Index lists grouped for the kernel: group g's lists are idx[start[g] * group : start[g + 1] * group],
+    one index per list of the group at each position, padded at the end with `zero` (the index of
+    the source's zero row, after its last); rows[g * group + r] is the output row of slot r (-1 for
+    an empty slot)."""
 
     start: Tensor  # int64 [n_groups + 1]
     idx: Tensor    # int32, position-major within a group
-    rows: Tensor   # int32 [n_groups * G]
-    lists: tuple[np.ndarray, ...]  # the plain lists (for the reference sums)
-    targets: tuple[int, ...]       # the output row of each list
-    zero: int                      # the padding index: the source's zero row, after its last
-    n_out: int                     # 1 + the largest output row
+    rows: Tensor   # int32 [n_groups * group]
+    group: int
+    zero: int
+    n_out: int     # 1 + the largest output row
+
+    def plain(self) -> list[tuple[int, np.ndarray]]:
+        """(output row, list) for every list, the padding left out."""
+        out = []
+        for g in range(self.start.numel() - 1):
+            block = self.idx[self.start[g] * self.group:self.start[g + 1] * self.group].view(-1, self.group).numpy()
+            for slot in range(self.group):
+                row = int(self.rows[g * self.group + slot])
+                if row >= 0:
+                    members = block[:, slot]
+                    out.append((row, members[members != self.zero]))
+        return out
 
 
 def group_lists(lists: list[np.ndarray], zero: int, group: int, targets: list[int] | None = None) -> MarkLists:
@@ -66,20 +78,21 @@ def group_lists(lists: list[np.ndarray], zero: int, group: int, targets: list[in
         idx.append(block.ravel())
         rows += [targets[o] for o in members] + [-1] * (group - len(members))
         start.append(start[-1] + length)
-    return MarkLists(torch.tensor(start, dtype=torch.int64), torch.from_numpy(np.concatenate(idx or [np.zeros(0)]))
-                     .to(torch.int32), torch.tensor(rows, dtype=torch.int32), tuple(lists), tuple(targets), zero,
-                     max(targets, default=-1) + 1)
+    idx_all = np.concatenate(idx) if idx else np.zeros(0, dtype=np.int32)
+    return MarkLists(torch.tensor(start, dtype=torch.int64), torch.from_numpy(idx_all),
+                     torch.tensor(rows, dtype=torch.int32), group, zero, max(targets, default=-1) + 1)
 
 
 def ordered_sums(lists: MarkLists, src: Tensor, offset: Tensor, scale: float) -> Tensor:
-    """What the kernel computes, list by list with torch additions: offset + scale * the sum of
-    src[list] in list order, in the list's output row (slow: for probes and tests)."""
+    """What the kernel computes, list by list with torch additions and without the padding:
+    offset + scale * the sum of src[list] in list order, in the list's output row (slow: for
+    probes and tests; rows no list names are 0)."""
     out = torch.zeros(lists.n_out, src.shape[1], dtype=src.dtype)
-    for o, members in zip(lists.targets, lists.lists):
+    for row, members in lists.plain():
         acc = torch.zeros(src.shape[1], dtype=src.dtype)
         for k in members:
             acc = acc + src[int(k)]
-        out[o] = torch.add(offset, acc, alpha=scale)
+        out[row] = torch.add(offset, acc, alpha=scale)
     return out
 
 

@@ -1,7 +1,8 @@
 """Small C kernels shipped as source, compiled on first use with the system C compiler.
 
 Used where a loop over the state in one pass beats a chain of torch kernels (each a full pass
-through memory) and can round exactly as they do, so the numbers stay those of the eager path.
+through memory) and can round exactly as they do, so the numbers stay those of the eager path;
+the one exception, the first layer's marked-pixel gathers (`marked_pixels`), says so.
 A library is compiled with ``$CC`` (else ``cc`` or ``gcc``) for this CPU (``-march=native``)
 into a cache directory, keyed by the source, the flags, the compiler and the CPU's feature
 flags (so a shared home directory on a heterogeneous cluster keeps one build per kind of
@@ -105,7 +106,7 @@ def load(source: str) -> Library | None:
         return Library(ctypes.CDLL(str(library)), library)
     except (OSError, RuntimeError, subprocess.SubprocessError) as error:
         _PROBLEMS[source] = str(error)
-        warnings.warn(f"compiled kernel {source} unavailable, using the eager path (same numbers, slower): {error}",
+        warnings.warn(f"compiled kernel {source} unavailable, using the torch path instead (slower): {error}",
                       RuntimeWarning, stacklevel=3)
         return None
 

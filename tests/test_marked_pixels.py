@@ -38,8 +38,8 @@ def state_for(images: torch.Tensor, depth=4, replicas=3, width=5, seed=1) -> tup
     def u(*shape):
         return (torch.rand(*shape, generator=g, dtype=images.dtype) * 2 - 1) * 0.9
 
-    state = TdlmState(u(depth - 1, replicas, M, width), u(replicas, width, n_input), u(depth - 2, replicas, width, width),
-                      u(replicas, 2, width))
+    state = TdlmState(u(depth - 1, replicas, M, width), u(replicas, width, n_input),
+                      u(depth - 2, replicas, width, width), u(replicas, 2, width))
     labels = torch.eye(2, dtype=images.dtype)[torch.arange(M) % 2] * 2 - 1
     return state, labels
 
@@ -53,6 +53,8 @@ def test_grouped_lists_hold_every_list_once_longest_first_padded_with_the_zero_r
     assert [r[0] for r in idx] == [0, 2, 3, 5] and [r[1] for r in idx] == [1, 4, 9, 9]
     assert [r[2] for r in idx] == [2, 9, 9, 9]
     assert grouped.zero == 9 and grouped.n_out == 14
+    assert [(row, members.tolist()) for row, members in grouped.plain()] == [
+        (12, [0, 2, 3, 5]), (10, [1, 4]), (13, [2]), (11, [])]
 
 
 @needs_kernel
@@ -67,7 +69,8 @@ class _Reversed:
         self.kernel, self.group, self.lanes, self.room = kernel, kernel.group, kernel.lanes, kernel.room
 
     def __call__(self, lists, src, offset, scale, out):
-        reverse = group_lists([members[::-1] for members in lists.lists], lists.zero, self.group, list(lists.targets))
+        plain = lists.plain()
+        reverse = group_lists([members[::-1] for _, members in plain], lists.zero, self.group, [r for r, _ in plain])
         self.kernel(reverse, src, offset, scale, out)
 
 
