@@ -5,7 +5,8 @@ with S_0 the training images and S_L the labels held fixed. Every replica is an 
 system, so energies are reported per replica and per layer.
 
 The state is held packed, layer-major, so that all hidden-to-hidden layers are one batched
-matrix product and the first layer's product with the shared images is one large GEMM:
+matrix product and the first layer's product with the shared images is one call over all
+replicas (a large GEMM, or on CPU gathers over the images' marked pixels, `marked_pixels`):
 
     S      [L-1, R, M, N]     hidden spins S_1..S_{L-1}
     J_in   [R, N, N0]         J_1
@@ -163,8 +164,8 @@ def analytic_forces(
     dE_l/dS_l = g,  dE_l/dS_{l-1} = d J_l,  dE_l/dJ_l = d^T S_{l-1}  with d = g (th^2 - 1).
     At E_l = 0 exactly the subgradient g = 0 is taken (a satisfied layer exerts no force, no NaN).
     With `out` every result except the (fresh) energies is written into its buffers; about 20
-    kernels per call, the first layer's product with the shared images one GEMM over replicas
-    (over the images' varying pixels only, see `ForceBuffers`).
+    kernels per call, the first layer's product with the shared images one call over replicas
+    (gathers over the images' marked pixels, or a GEMM over their varying pixels: `ForceBuffers`).
     """
     if out is None or not out.fits(state, images, labels):
         out = ForceBuffers(state, images, labels)
