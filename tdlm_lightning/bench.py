@@ -133,12 +133,12 @@ def naive_step(models: list[NaiveReplica], velocities: list[list[Tensor]], image
 
 
 def bench_naive(machine: ThermalMachine, steps: int) -> float:
-    """Seconds per MD step of the naive baseline on the machine's state."""
+    """Seconds per MD step of the naive baseline on the machine's state (best of 3 timings, as for (b))."""
     models = [NaiveReplica(machine.state, a).to(machine.S.device) for a in range(machine.n_total)]
     velocities = [[torch.zeros_like(p) for p in m.parameters()] for m in models]
     naive_step(models, velocities, machine.images, machine.labels)  # warm-up
     return _timed(lambda: [naive_step(models, velocities, machine.images, machine.labels) for _ in range(steps)],
-                  machine.S.device, repeats=1)[0] / steps
+                  machine.S.device)[0] / steps
 
 
 # --------------------------------------------------------------------- (b) the integrator
@@ -336,7 +336,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--steps", type=int, default=200, help="MD steps timed for (b), best of 3")
     parser.add_argument("--train-steps", type=int, default=2000,
                         help="MD steps of the (c) run (its measurements at 0, 1, 10, 100, ... cost a fixed time)")
-    parser.add_argument("--naive-steps", type=int, default=10, help="MD steps timed for (a)")
+    parser.add_argument("--naive-steps", type=int, default=10, help="MD steps per timing of (a), best of 3")
     parser.add_argument("--threads", type=int, default=None, help="torch intra-op threads (default: torch's)")
     parser.add_argument("--skip", default="", help="comma-separated paths to skip: a, c")
     parser.add_argument("--cuda-graph-steps", type=int, default=0,
