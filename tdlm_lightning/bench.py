@@ -211,10 +211,10 @@ def first_layer_form(machine: ThermalMachine) -> str:
     """How the first layer's two products run, in words."""
     buffers = machine._force_workspace(machine.state)
     if buffers.marked is not None:
-        return (f"layer-1 products as gathers over the marked pixels "
-                f"({buffers.marked.marks / machine.images.shape[0]:.0f} per image)")
+        return f"layer-1 products as {buffers.first_layer_path} ({buffers.marked.marks / machine.images.shape[0]:.0f} " \
+               "marked pixels per image)"
     pixels = machine.images.shape[1] if buffers.varying is None else buffers.varying.numel()
-    return f"layer-1 products as GEMMs over {pixels} of 784 pixels"
+    return f"layer-1 products as {buffers.first_layer_path} ({pixels} of 784 pixels)"
 
 
 def force_product_flops(machine: ThermalMachine) -> int:

@@ -103,6 +103,14 @@ class ForceBuffers:
             self.bias = torch.empty(R * N, **like)              # sum_k c_k J_ik
             self.d_sum = torch.empty(R * N, **like)             # sum_mu d_mu,i
 
+    @property
+    def first_layer_path(self) -> str:
+        """How the first layer's two products run: "marked-pixel gathers" (roundings of their own),
+        "GEMMs over the varying pixels" or "GEMMs"."""
+        if self.marked is not None:
+            return "marked-pixel gathers"
+        return "GEMMs" if self.varying is None else "GEMMs over the varying pixels"
+
     def _products_scratch(self, S: Tensor) -> Tensor | None:
         """Where the down-terms d J are formed before they are added (`add_batched_products_`):
         on CPU, for layers of at least PRODUCTS_MIN_LAYER numbers, the first layer's tanh buffer

@@ -14,6 +14,7 @@ of every log.
 from __future__ import annotations
 
 import math
+import warnings
 from typing import Any
 
 import lightning as L
@@ -303,8 +304,14 @@ class ThermalMachine(L.LightningModule):
         self.n_replicas = n_replicas
         self.invalidate_forces()
 
+    def first_layer_path(self) -> str:
+        """How this machine computes the first layer's products (`ForceBuffers.first_layer_path`): the
+        one choice of kernels that changes the roundings, so a run's trajectory depends on it."""
+        return self._force_workspace(self.state).first_layer_path
+
     def on_save_checkpoint(self, checkpoint: dict[str, Any]) -> None:
-        checkpoint["tdlm"] = {"md_step": self.md_step, "n_replicas": self.n_replicas}
+        checkpoint["tdlm"] = {"md_step": self.md_step, "n_replicas": self.n_replicas,
+                              "first_layer_path": self.first_layer_path()}
 
     def on_load_checkpoint(self, checkpoint: dict[str, Any]) -> None:
         saved = checkpoint.get("hyper_parameters", {})
@@ -318,4 +325,10 @@ class ThermalMachine(L.LightningModule):
         if meta["n_replicas"] != self.n_replicas:
             # Grow to the checkpoint's replica layout before its tensors are copied in.
             self.spawn_replicas(meta["n_replicas"])
+        saved_path, path = meta.get("first_layer_path"), self.first_layer_path()
+        if saved_path is not None and saved_path != path:
+            warnings.warn(f"the checkpoint was integrated with {saved_path} for the first layer's products and this "
+                          f"run uses {path} (compiled kernels unavailable or TDLM_NATIVE set differently): it "
+                          "continues the same dynamics with other float round-off, not bit for bit", UserWarning,
+                          stacklevel=2)
         self.invalidate_forces()

@@ -176,6 +176,7 @@ def execute(run: Run) -> dict[str, Any]:
     info_path = run.run_dir / RUN_INFO_FILE
     info = json.loads(info_path.read_text())
     info["summary"] = summary
+    info["first_layer_path"] = run.machine.first_layer_path()  # the trajectory's roundings depend on it
     atomic_write_text(info_path, json.dumps(info, indent=2))
     log.info("finished: %s", json.dumps(summary))
     return summary

@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import json
+import warnings
+
 import numpy as np
 import pytest
 import torch
@@ -162,7 +165,7 @@ def test_the_benchmark_machine_uses_the_marks_and_counts_their_lists_as_image_da
     optimizer = machine.make_optimizer()
     machine.integrate(2, optimizer)
     buffers = machine._force_workspace(machine.state)
-    assert buffers.marked is not None and "gathers over the marked pixels" in bench.first_layer_form(machine)
+    assert buffers.marked is not None and "marked-pixel gathers" in bench.first_layer_form(machine)
     held = bench._held_by_kind(machine, optimizer)
     names = {id(t) for t in held["image copy"]}
     assert all(id(t) in names for t in buffers.marked.list_tensors())
@@ -189,3 +192,23 @@ def test_marked_pixels_are_not_built_for_cuda_or_other_dtypes():
     constant = (images == images[:1]).all(dim=0)
     assert MarkedPixels.of(images.to(torch.float16), constant, 4, KERNEL) is None
     assert MarkedPixels.of(images, constant, 4, None) is None
+
+
+@needs_kernel
+def test_a_run_records_its_first_layer_path_and_a_resume_on_another_path_warns(tiny_config, tmp_path, monkeypatch):
+    from tdlm_lightning.run import build_run, execute
+
+    execute(build_run(tiny_config("t_max=0.5", "checkpoint.every_steps=0"), tmp_path / "run"))
+    assert json.loads((tmp_path / "run" / "run.json").read_text())["first_layer_path"] == "marked-pixel gathers"
+    checkpoint = torch.load(tmp_path / "run" / "checkpoints" / "last.ckpt", weights_only=False)
+    assert checkpoint["tdlm"]["first_layer_path"] == "marked-pixel gathers"
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        execute(build_run(tiny_config("t_max=0.75", "checkpoint.every_steps=0", "ckpt_path=last"), tmp_path / "run"))
+    assert not [w for w in caught if "first layer's products" in str(w.message)]  # the same path: silent
+    monkeypatch.setattr(hamiltonian, "verified_marked_kernel", lambda: None)  # as without a compiler
+    with pytest.warns(UserWarning, match="integrated with marked-pixel gathers .* this run uses GEMMs over the varying"):
+        resumed = build_run(tiny_config("t_max=1.0", "checkpoint.every_steps=0", "ckpt_path=last"), tmp_path / "run")
+        execute(resumed)
+    assert resumed.machine.md_step == 100
+    assert json.loads((tmp_path / "run" / "run.json").read_text())["first_layer_path"] == "GEMMs over the varying pixels"
