@@ -130,7 +130,8 @@ def test_a_later_waiting_time_branches_from_the_checkpoint_before_an_earlier_spa
     """Up to its spawn a run with t_w = 0.5 is the trajectory of any run with a later t_w, so
     a t_w = 0.8 run started from its before_t_w.ckpt ends identical to one run from t = 0."""
     branch_point = reference("float32") / "checkpoints" / "before_t_w.ckpt"
-    assert torch.load(branch_point, weights_only=False)["tdlm"] == {"md_step": 50, "n_replicas": 1}
+    meta = torch.load(branch_point, weights_only=False)["tdlm"]
+    assert (meta["md_step"], meta["n_replicas"]) == (50, 1)
     scratch = train(tmp_path / "scratch", "replicas.t_w=0.8")
     branched = train(tmp_path / "branched", "replicas.t_w=0.8", f"ckpt_path={branch_point}")
     assert scratch.returncode == 0 and branched.returncode == 0, branched.stderr[-2000:]
