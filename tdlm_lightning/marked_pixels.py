@@ -65,8 +65,11 @@ class MarkLists(NamedTuple):
 
 def group_lists(lists: list[np.ndarray], zero: int, group: int, targets: list[int] | None = None) -> MarkLists:
     """Group the lists by `group`, longest first (so little padding), padding with `zero`; list o
-    sums into output row targets[o] (default o)."""
+    sums into output row targets[o] (default o). Every index must be a source row, in [0, zero)."""
     targets = list(range(len(lists))) if targets is None else targets
+    if len(targets) != len(lists) or any(len(members) and not 0 <= min(members) <= max(members) < zero
+                                         for members in lists):
+        raise ValueError(f"lists must name source rows 0..{zero - 1}, one output row each")
     order = sorted(range(len(lists)), key=lambda o: -len(lists[o]))
     start, idx, rows = [0], [], []
     for first in range(0, len(order), group):

@@ -60,6 +60,13 @@ def test_grouped_lists_hold_every_list_once_longest_first_padded_with_the_zero_r
         (12, [0, 2, 3, 5]), (10, [1, 4]), (13, [2]), (11, [])]
 
 
+def test_lists_that_name_rows_outside_the_source_are_refused():
+    with pytest.raises(ValueError, match="source rows 0..8"):
+        group_lists([np.array([1, 9])], zero=9, group=2)
+    with pytest.raises(ValueError, match="one output row each"):
+        group_lists([np.array([1])], zero=9, group=2, targets=[0, 1])
+
+
 @needs_kernel
 def test_the_kernel_sums_in_list_order_as_torch_additions_do():
     assert marked_kernel_mismatch(KERNEL) is None
