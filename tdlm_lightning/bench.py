@@ -207,26 +207,30 @@ def matmul_flops(M: int, N: int, L: int, R: int, n_input: int = 784, n_output: i
     return 2 * R * M * (2 * n_input * N + 3 * (L - 2) * N * N + 3 * n_output * N)
 
 
+def first_layer_pixels(machine: ThermalMachine) -> int:
+    """How many pixels the first layer's GEMMs run over (784 unless constant ones are split off)."""
+    buffers = machine._force_workspace(machine.state)
+    return machine.images.shape[1] if buffers.varying is None else buffers.varying.numel()
+
+
 def first_layer_form(machine: ThermalMachine) -> str:
     """How the first layer's two products run, in words."""
     buffers = machine._force_workspace(machine.state)
-    if buffers.marked is not None:
-        return f"layer-1 products as {buffers.first_layer_path} ({buffers.marked.marks / machine.images.shape[0]:.0f} " \
-               "marked pixels per image)"
-    pixels = machine.images.shape[1] if buffers.varying is None else buffers.varying.numel()
-    return f"layer-1 products as {buffers.first_layer_path} ({pixels} of 784 pixels)"
+    if buffers.marked is None:
+        return f"layer-1 products as {buffers.first_layer_path} ({first_layer_pixels(machine)} of 784 pixels)"
+    per_image = buffers.marked.marks / machine.images.shape[0]
+    return f"layer-1 products as {buffers.first_layer_path} ({per_image:.0f} marked pixels per image)"
 
 
 def force_product_flops(machine: ThermalMachine) -> int:
     """FLOPs of one force evaluation's products as they run: `matmul_flops`, with layer 1 over the
     pixels its GEMMs multiply, or, for the marked-pixel gathers, one addition per mark and column each
     way (the small bias and constant-pixel terms left out either way)."""
-    buffers = machine._force_workspace(machine.state)
+    marked = machine._force_workspace(machine.state).marked
     n_hidden, R, M, N = machine.S.shape
-    if buffers.marked is not None:
-        return matmul_flops(M, N, n_hidden + 1, R, n_input=0) + 2 * buffers.marked.marks * R * N
-    pixels = machine.images.shape[1] if buffers.varying is None else buffers.varying.numel()
-    return matmul_flops(M, N, n_hidden + 1, R, n_input=pixels)
+    if marked is not None:
+        return matmul_flops(M, N, n_hidden + 1, R, n_input=0) + 2 * marked.marks * R * N
+    return matmul_flops(M, N, n_hidden + 1, R, n_input=first_layer_pixels(machine))
 
 
 def bench_products(machine: ThermalMachine, repeats: int, dense: bool = False) -> float:
