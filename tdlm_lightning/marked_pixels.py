@@ -34,7 +34,7 @@ __all__ = ["MAX_MARKED_SHARE", "MarkLists", "MarkedPixels", "MarkedSums", "group
 SOURCE = "marked_pixels.c"
 DTYPES = {torch.float32: 0, torch.float64: 1}
 MAX_MARKED_SHARE = 0.35
-"""Above this share of marked pixels the dense GEMMs are as fast (measured: 2-2.5x faster at 22%)."""
+"""Above this share of marked pixels the dense GEMMs are as fast (the gathers measured 2-2.5x faster at 22%)."""
 
 
 class MarkLists(NamedTuple):
