@@ -34,7 +34,8 @@ __all__ = ["MAX_MARKED_SHARE", "MarkLists", "MarkedPixels", "MarkedSums", "group
 SOURCE = "marked_pixels.c"
 DTYPES = {torch.float32: 0, torch.float64: 1}
 MAX_MARKED_SHARE = 0.35
-"""Above this share of marked pixels the dense GEMMs are as fast (the gathers measured 2-2.5x faster at 22%)."""
+"""Above this share of marked pixels the GEMMs run instead. Both products, M = 2000, 784 random
+pixels, 80 columns: the gathers 1.8x faster at 20%, 1.5-1.6x at 30-35%, 0.7x at 45%."""
 
 
 class MarkLists(NamedTuple):
