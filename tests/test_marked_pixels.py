@@ -20,7 +20,8 @@ needs_kernel = pytest.mark.skipif(KERNEL is None, reason="marked-pixel kernel un
 
 @pytest.fixture(autouse=True)
 def kernel_on(monkeypatch):
-    """The suite may run with TDLM_NATIVE=0; these tests ask for the kernel where it exists."""
+    """The forces use the kernel checked at import (None where it cannot be built or TDLM_NATIVE=0
+    is set, and the kernel tests then skip), whatever a test changes afterwards."""
     monkeypatch.setattr(hamiltonian, "verified_marked_kernel", lambda: KERNEL)
 
 
@@ -28,9 +29,9 @@ def sparse_images(n_train: int, n_input: int, kind: str, seed: int = 0, dtype=to
     """Two-valued images with ~15% of one value ("ink") and three constant pixels of each value."""
     g = torch.Generator().manual_seed(seed)
     ink = torch.rand(n_train, n_input, generator=g) < 0.15
-    low, high = {"+/-1": (-1.0, 1.0), "0/1": (0.0, 1.0), "rare low": (1.0, -1.0)}[kind]  # value where ink, else
-    images = torch.where(ink, high, low)
-    images[:, :3], images[:, 3:6] = low, high
+    background, ink_value = {"+/-1": (-1.0, 1.0), "0/1": (0.0, 1.0), "rare low": (1.0, -1.0)}[kind]
+    images = torch.where(ink, ink_value, background)
+    images[:, :3], images[:, 3:6] = background, ink_value
     return images.to(dtype)
 
 
