@@ -129,9 +129,11 @@ def test_naive_baseline_has_the_same_energy(make_state):
 def test_benchmark_runs_end_to_end_on_a_tiny_config(capsys):
     results = bench.main("--M 16 --N 3 --L 3 --replicas 2 --steps 4 --naive-steps 2 --threads 1".split())
     out = capsys.readouterr().out
-    for key in ("a", "b", "b_cpu", "c", "c_cpu", "gflops", "matmul_gflops", "bytes_per_replica"):
+    for key in ("a", "b", "b_cpu", "c", "c_cpu", "gflops", "matmul_gflops", "dense_gflops", "dense_matmul_gflops",
+                "bytes_per_replica"):
         assert math.isfinite(results[key]) and results[key] > 0, key
     assert "(b)/(a)" in out and "(c)/(b)" in out and "replica-steps/s" in out and "main thread busy" in out
+    assert "dense-equivalent" in out and "layer-1 products as" in out
     expected = "on" if native.enabled() and langevin.verified_fused_step() is not None else "off"
     assert f"fused CPU step: {expected}" in out
     # Held memory: state + velocity + force is the floor (3 numbers per degree of freedom).
