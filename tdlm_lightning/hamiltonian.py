@@ -83,7 +83,7 @@ class ForceBuffers:
         if self.marked is None:
             self.th_in = torch.empty(M, R * N, **like)         # tanh fields of layer 1, [M, R, N] flat
         else:  # with the zero row and room the kernel's gathers of d need
-            self.th_in_storage, self.th_in = self.marked.source_rows(M, R * N, S.dtype)
+            self.th_in_storage, self.th_in = self.marked.source_rows()
         self.th_mid = torch.empty(J_mid.shape[0] * R, M, N, **like)
         self.products = self._products_scratch(S)
         self.th_out = torch.empty(R, M, labels.shape[1], **like)

@@ -166,24 +166,27 @@ class MarkedPixels:
         self.by_pixel = group_lists([np.flatnonzero(marks_np[:, k]) for k in pixels], M, kernel.group, pixels)
         self.weights_storage, self.weights_t = _with_room(n_pixels, width, kernel.room(dtype), dtype)  # J_1^T
         self.marks = int(marks.sum())
+        self._d_shape = (M, width, dtype)
 
     @classmethod
     def of(cls, images: Tensor, constant: Tensor, width: int, kernel: MarkedSums | None) -> MarkedPixels | None:
         """The marked-pixel products for these images, if they take two values with a rare one."""
         if kernel is None or images.device.type != "cpu" or images.dtype not in DTYPES or constant.all():
             return None
-        values = torch.unique(images[:, ~constant])
+        varying = images[:, ~constant]
+        values = torch.unique(varying)
         if values.numel() != 2:
             return None
         low, high = values.tolist()
-        share_high = float((images[:, ~constant] == high).double().mean())
+        share_high = float((varying == high).double().mean())
         marked, unmarked = (high, low) if share_high <= 0.5 else (low, high)
         if min(share_high, 1 - share_high) > MAX_MARKED_SHARE:
             return None
         return cls(images, constant, marked, unmarked, width, kernel)
 
-    def source_rows(self, M: int, width: int, dtype: torch.dtype) -> tuple[Tensor, Tensor]:
-        """A buffer for the d of the weight gradient, with the zero row and room the kernel needs."""
+    def source_rows(self) -> tuple[Tensor, Tensor]:
+        """A buffer [M, W] for the d of the weight gradient, with the zero row and room the kernel needs."""
+        M, width, dtype = self._d_shape
         return _with_room(M, width, self.kernel.room(dtype), dtype)
 
     def fields(self, J: Tensor, bias: Tensor, out: Tensor) -> None:
