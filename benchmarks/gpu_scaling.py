@@ -57,6 +57,9 @@ def main() -> None:
     parser.add_argument("--graph-steps", type=int, default=50)
     parser.add_argument("--out", default=None, help="also write the results as JSON here")
     args = parser.parse_args()
+    for flag, values in (("--steps", [args.steps]), ("--replicas", args.replicas), ("--graph-steps", [args.graph_steps])):
+        if min(values) < 1:
+            parser.error(f"{flag} must be >= 1, got {' '.join(map(str, values))}")
     if not torch.cuda.is_available():
         raise SystemExit("no CUDA device: this script is for a GPU (use python -m tdlm_lightning.bench on CPU)")
     torch.backends.cuda.matmul.allow_tf32 = args.tf32

@@ -327,6 +327,23 @@ def report_memory(held: dict[str, int], replicas: int, dof_bytes: int, layer_byt
               f"= {n / layer_bytes:.1f} hidden layers")
 
 
+SKIPPABLE = ("a", "c")
+"""The paths --skip may leave out: (b) is what every ratio is taken against."""
+
+
+def _device_problem(device: str) -> str | None:
+    """Why the benchmark cannot run on ``device`` (None: it can)."""
+    try:
+        kind = torch.device(device).type
+    except RuntimeError as error:
+        return str(error)
+    if kind not in ("cpu", "cuda"):
+        return f"only cpu and cuda devices are benchmarked, not {kind}"
+    if kind == "cuda" and not torch.cuda.is_available():
+        return "no CUDA device is available here"
+    return None
+
+
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0], prog="python -m tdlm_lightning.bench")
     parser.add_argument("--M", type=int, default=2000, help="training images")
@@ -342,7 +359,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
                         help="MD steps of the (c) run (its measurements at 0, 1, 10, 100, ... cost a fixed time)")
     parser.add_argument("--naive-steps", type=int, default=10, help="MD steps per timing of (a), best of 3")
     parser.add_argument("--threads", type=int, default=None, help="torch intra-op threads (default: torch's)")
-    parser.add_argument("--skip", default="", help="comma-separated paths to skip: a, c")
+    parser.add_argument("--skip", default="", help=f"comma-separated paths to skip: {', '.join(SKIPPABLE)}")
     parser.add_argument("--cuda-graph-steps", type=int, default=0,
                         help="(b) and (c) replay blocks of this many MD steps from a CUDA graph (GPU only; 0: off)")
     args = parser.parse_args(argv)
@@ -351,6 +368,15 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
             parser.error(f"--{key.replace('_', '-')} must be >= 1, got {getattr(args, key)}")
     if args.L < 2:
         parser.error(f"--L must be >= 2, got {args.L}")
+    if args.threads is not None and args.threads < 1:
+        parser.error(f"--threads must be >= 1, got {args.threads}")
+    unknown = set(filter(None, args.skip.split(","))) - set(SKIPPABLE)
+    if unknown:
+        parser.error(f"--skip: unknown path(s) {', '.join(sorted(unknown))}; the skippable ones are "
+                     f"{', '.join(SKIPPABLE)}")
+    device_problem = _device_problem(args.device)
+    if device_problem:
+        parser.error(f"--device {args.device}: {device_problem}")
     if args.cuda_graph_steps < 0 or (args.cuda_graph_steps and not args.device.startswith("cuda")):
         parser.error(f"--cuda-graph-steps must be >= 0, and 0 without a CUDA --device, got {args.cuda_graph_steps}")
     return args

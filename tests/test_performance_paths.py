@@ -148,6 +148,25 @@ def test_bench_rejects_bad_sizes():
         bench.parse_args(["--device", "cpu", "--cuda-graph-steps", "5"])
 
 
+@pytest.mark.parametrize("argv, named", [
+    (["--threads", "0"], "--threads"),
+    (["--skip", "a,x"], "--skip: unknown path(s) x"),
+    (["--device", "tpu9"], "--device tpu9"),
+    (["--device", "meta"], "only cpu and cuda"),
+])
+def test_bench_names_the_bad_flag_before_any_work(argv, named, capsys):
+    with pytest.raises(SystemExit):
+        bench.parse_args(argv)
+    assert named in capsys.readouterr().err
+
+
+@pytest.mark.skipif(torch.cuda.is_available(), reason="checks the message on a machine without CUDA")
+def test_bench_refuses_cuda_without_a_gpu(capsys):
+    with pytest.raises(SystemExit):
+        bench.parse_args(["--device", "cuda"])
+    assert "no CUDA device is available here" in capsys.readouterr().err
+
+
 def _compare_trees():
     spec = importlib.util.spec_from_file_location("compare_trees", ROOT / "benchmarks" / "compare_trees.py")
     module = importlib.util.module_from_spec(spec)
