@@ -7,6 +7,7 @@ from pathlib import Path
 
 import hydra
 from hydra.core.hydra_config import HydraConfig
+from hydra.types import RunMode
 from omegaconf import DictConfig
 
 from tdlm_lightning.config import ConfigError, check_override_keys
@@ -17,7 +18,13 @@ CONF = Path(__file__).resolve().parent / "conf"
 
 @hydra.main(config_path="conf", config_name="config", version_base="1.3")
 def main(cfg: DictConfig) -> dict:
-    run = build_run(cfg, HydraConfig.get().runtime.output_dir)
+    hydra_cfg = HydraConfig.get()
+    try:
+        run = build_run(cfg, hydra_cfg.runtime.output_dir)
+    except ConfigError as error:
+        if hydra_cfg.mode == RunMode.RUN:  # one run: the message alone; in a sweep the other jobs go on
+            sys.exit(f"error: {error}")
+        raise
     return execute(run)
 
 

@@ -11,6 +11,7 @@ from pathlib import Path
 from typing import Any
 
 import lightning as L
+import torch
 from lightning.pytorch.loggers import TensorBoardLogger
 from omegaconf import DictConfig, OmegaConf
 
@@ -66,11 +67,20 @@ def check_memory(cfg: DictConfig) -> None:
                                f"{needed / 2**30:.1f} GiB, more than this machine's {available / 2**30:.1f} GiB")
 
 
+def check_accelerator(cfg: DictConfig) -> None:
+    """Refuse a GPU accelerator where torch sees no CUDA device, before Lightning fails on it later."""
+    accelerator = cfg.trainer.accelerator
+    if accelerator in ("gpu", "cuda") and not torch.cuda.is_available():
+        raise ConfigError("trainer.accelerator", f"{accelerator} asks for a CUDA device and torch sees none here "
+                                                 "(torch.cuda.is_available() is False); run with trainer=cpu")
+
+
 def prepare_config(cfg: DictConfig) -> dict[str, Any]:
     """Resolve alpha / ln_alpha, then validate every key; raises ConfigError naming the key."""
     ratio = resolve_storage_ratio(cfg)
     validate(cfg)
     check_memory(cfg)
+    check_accelerator(cfg)
     return ratio
 
 

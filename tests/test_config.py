@@ -8,6 +8,7 @@ import sys
 from pathlib import Path
 
 import pytest
+import torch
 
 from tdlm_lightning.config import SCHEMA, ConfigError, check_override_keys, schema_table
 from tdlm_lightning.run import build_run, prepare_config
@@ -39,6 +40,7 @@ BAD = [
     ("seed=1.5", "seed"),
     ("trainer.cuda_graph_steps=50", "trainer.cuda_graph_steps"),  # on CPU
     ("trainer.cuda_graph_steps=-1", "trainer.cuda_graph_steps"),
+    *([("trainer.accelerator=gpu", "trainer.accelerator")] if not torch.cuda.is_available() else []),
 ]
 
 
@@ -82,6 +84,14 @@ def test_unknown_command_line_key_suggests_the_nearest():
                             capture_output=True, text=True, timeout=120)
     assert result.returncode != 0
     assert "did you mean 'dynamics.temperature'" in result.stderr
+
+
+def test_a_bad_value_on_the_command_line_prints_one_line_naming_the_key(tmp_path):
+    result = subprocess.run([sys.executable, str(ROOT / "train.py"), "dynamics.dt=-1", f"hydra.run.dir={tmp_path}"],
+                            capture_output=True, text=True, timeout=120)
+    assert result.returncode != 0
+    assert "error: config key 'dynamics.dt': must be > 0, got -1" in result.stderr
+    assert "Traceback" not in result.stderr
 
 
 def test_schema_table_lists_every_key():
