@@ -314,17 +314,22 @@ def bench_train_path(args: argparse.Namespace, steps: int) -> tuple[float, float
 
 
 # ------------------------------------------------------------------------------- report
-def report_memory(held: dict[str, int], replicas: int, dof_bytes: int, layer_bytes: int) -> None:
-    """Print the bytes held per replica by kind against the target count (state + velocity + force)."""
+def report_memory(held: dict[str, int], replicas: int, dof_bytes: int, layer_bytes: int) -> float:
+    """Print the bytes held per replica by kind, and against the issue's count (state + velocity + force
+    + one hidden layer of temporaries); returns held / that count."""
     per = {kind: n / replicas for kind, n in held.items()}
-    target = per["state"] + per["velocity"] + per["force"]
+    floor = per["state"] + per["velocity"] + per["force"]
     extra = {kind: n for kind, n in per.items() if kind not in ("state", "velocity", "force") and n}
     total = sum(per.values())
-    print(f"memory held by the MD loop per replica: {total / 1e6:.3f} MB = {total / target:.2f} x state+velocity+force "
-          f"({target / 1e6:.3f} MB = {target / dof_bytes:.2f} numbers per degree of freedom)")
+    print(f"memory held by the MD loop per replica: {total / 1e6:.3f} MB = {total / floor:.2f} x state+velocity+force "
+          f"({floor / 1e6:.3f} MB = {floor / dof_bytes:.2f} numbers per degree of freedom)")
     for kind, n in extra.items():
         print(f"  + {kind:18s} {n / 1e6:8.3f} MB = {n / dof_bytes:.2f} x the state "
               f"= {n / layer_bytes:.1f} hidden layers")
+    target = floor + layer_bytes
+    print(f"against the target count (state + velocity + force + one hidden layer of temporaries, "
+          f"{target / 1e6:.3f} MB): {total / target:.2f}x, {'met' if total <= target else 'not met'}")
+    return total / target
 
 
 SKIPPABLE = ("a", "c")
@@ -435,7 +440,7 @@ def main(argv: list[str] | None = None) -> dict[str, float]:
     print(f"dense-equivalent: {dense / 1e6:.1f} MFLOP per step (layer 1 as GEMMs over all 784 pixels) in (b)'s time "
           f"= {results['dense_gflops']:.1f} GFLOP/s vs {results['dense_matmul_gflops']:.1f} GFLOP/s for those GEMMs "
           f"alone: {results['dense_gflops'] / results['dense_matmul_gflops']:.0%}")
-    report_memory(held, R, n_dof * elsize, args.M * args.N * elsize)
+    results["memory_vs_target"] = report_memory(held, R, n_dof * elsize, args.M * args.N * elsize)
     results["bytes_per_replica"] = sum(held.values()) / R
     if machine.S.device.type == "cuda":
         results["peak_bytes"] = torch.cuda.max_memory_allocated(machine.S.device)

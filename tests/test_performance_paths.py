@@ -139,6 +139,9 @@ def test_benchmark_runs_end_to_end_on_a_tiny_config(capsys):
     # Held memory: state + velocity + force is the floor (3 numbers per degree of freedom).
     n_dof = 2 * 16 * 3 + 3 * 784 + 1 * 3 * 3 + 2 * 3
     assert results["bytes_per_replica"] >= 3 * n_dof * 4
+    target = 3 * n_dof * 4 + 16 * 3 * 4  # + one hidden layer (M x N) of temporaries
+    assert results["memory_vs_target"] == pytest.approx(results["bytes_per_replica"] / target)
+    assert f"{target / 1e6:.3f} MB): {results['memory_vs_target']:.2f}x" in out
 
 
 def test_bench_rejects_bad_sizes():
