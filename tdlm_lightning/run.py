@@ -68,7 +68,8 @@ def check_memory(cfg: DictConfig) -> None:
 
 
 def check_accelerator(cfg: DictConfig) -> None:
-    """Refuse a GPU accelerator where torch sees no CUDA device, before Lightning fails on it later."""
+    """Refuse a GPU accelerator where torch sees no CUDA device, before Lightning fails on it later
+    (a check of this machine, not of the config: `prepare_config` validates GPU presets anywhere)."""
     accelerator = cfg.trainer.accelerator
     if accelerator in ("gpu", "cuda") and not torch.cuda.is_available():
         raise ConfigError("trainer.accelerator", f"{accelerator} asks for a CUDA device and torch sees none here "
@@ -80,7 +81,6 @@ def prepare_config(cfg: DictConfig) -> dict[str, Any]:
     ratio = resolve_storage_ratio(cfg)
     validate(cfg)
     check_memory(cfg)
-    check_accelerator(cfg)
     return ratio
 
 
@@ -120,8 +120,9 @@ def resolve_checkpoint(ckpt_path: str | None, run_dir: Path) -> Path | None:
 
 
 def build_run(cfg: DictConfig, run_dir: str | Path) -> Run:
-    """Validate the config and build the run (no MD step is taken here)."""
+    """Validate the config, check this machine can run it, and build the run (no MD step is taken here)."""
     ratio = prepare_config(cfg)
+    check_accelerator(cfg)
     run_dir = Path(run_dir)
     ckpt_path = resolve_checkpoint(cfg.ckpt_path, run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
