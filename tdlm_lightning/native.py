@@ -4,10 +4,10 @@ Used where a loop over the state in one pass beats a chain of torch kernels (eac
 through memory) and can round exactly as they do, so the numbers stay those of the eager path;
 the one exception, the first layer's marked-pixel gathers (`marked_pixels`), says so.
 A library is compiled with ``$CC`` (else ``cc`` or ``gcc``) for this CPU (``-march=native``)
-into a cache directory, keyed by the source, the flags, the compiler and the CPU's feature
-flags (so a shared home directory on a heterogeneous cluster keeps one build per kind of
-node): ``$TDLM_CACHE_DIR``, else ``$XDG_CACHE_HOME/tdlm_lightning``, else
-``~/.cache/tdlm_lightning``. The file appears atomically, so parallel jobs may race for it. No
+into a cache directory, keyed by the source and the local headers it includes, the flags, the
+compiler and the CPU's feature flags (so a shared home directory on a heterogeneous cluster
+keeps one build per kind of node): ``$TDLM_CACHE_DIR``, else ``$XDG_CACHE_HOME/tdlm_lightning``,
+else ``~/.cache/tdlm_lightning``. The file appears atomically, so parallel jobs may race for it. No
 compiler, or a failed build, gives None and one warning; callers then run the eager path.
 ``TDLM_NATIVE=0`` turns every compiled kernel off where the caller does not insist on it.
 """
@@ -17,6 +17,7 @@ from __future__ import annotations
 import ctypes
 import hashlib
 import os
+import re
 import shutil
 import subprocess
 import tempfile
@@ -29,7 +30,7 @@ from typing import NamedTuple, TypeVar
 __all__ = ["FLAGS", "Library", "enabled", "load", "load_checked", "problem"]
 
 PACKAGE = Path(__file__).resolve().parent
-FLAGS = ("-O3", "-march=native", "-ffp-contract=off", "-fno-math-errno", "-fPIC", "-shared")
+FLAGS = ("-O3", "-march=native", "-ffp-contract=off", "-fno-math-errno", "-Wno-psabi", "-fPIC", "-shared")
 """No contraction of a*b+c beyond the kernels' explicit fma(): they round as torch's kernels do."""
 
 
@@ -59,10 +60,28 @@ def _cpu_flags() -> str:
     return os.uname().machine
 
 
+LOCAL_INCLUDE = re.compile(r'^\s*#\s*include\s+"([^"]+)"', re.MULTILINE)
+
+
+def _source_texts(source: Path) -> list[str]:
+    """The text of ``source`` and of the local headers it includes (``#include "..."``), recursively:
+    what the build depends on besides flags and compiler."""
+    texts, seen, pending = [], set(), [source]
+    while pending:
+        path = pending.pop(0).resolve()
+        if path in seen:
+            continue
+        seen.add(path)
+        text = path.read_text()
+        texts.append(text)
+        pending.extend(path.parent / name for name in LOCAL_INCLUDE.findall(text))
+    return texts
+
+
 def _build(source: Path, compiler: str) -> Path:
-    """Compile ``source`` (once per source, flags, compiler and CPU) and return the library's path."""
+    """Compile ``source`` (once per source and headers, flags, compiler and CPU) and return the library's path."""
     version = subprocess.run([compiler, "--version"], capture_output=True, text=True, timeout=60).stdout
-    key = hashlib.sha256("\0".join([source.read_text(), *FLAGS, version, _cpu_flags()]).encode()).hexdigest()[:16]
+    key = hashlib.sha256("\0".join([*_source_texts(source), *FLAGS, version, _cpu_flags()]).encode()).hexdigest()[:16]
     cache = _cache_dir()
     library = cache / f"{source.stem}-{key}.so"
     if library.exists():
