@@ -169,7 +169,7 @@ def test_baoa_is_time_reversible_with_walls():
     assert torch.allclose(-(v - dt * dudx(x.detach()) / m), v0, rtol=0, atol=1e-9)
 
 
-def _two_group_setup(dtype: torch.dtype, foreach: bool | None = None, seed: int = 0):
+def _two_group_setup(dtype: torch.dtype, foreach: bool | None = None, seed: int = 0, noise: str | None = None):
     """Three params in two groups: walls + baoa + a mass, and the paper scheme (all T > 0)."""
     torch.manual_seed(seed)
     a = torch.nn.Parameter(torch.rand(3, 4, dtype=dtype) * 2 - 1)
@@ -179,7 +179,7 @@ def _two_group_setup(dtype: torch.dtype, foreach: bool | None = None, seed: int 
         {"params": [a, b], "bounds": (-1.0, 1.0), "mass": 2.0},
         {"params": [c], "scheme": "paper", "friction": 0.3},
     ]
-    opt = LangevinOptimizer(groups, dt=0.1, temperature=0.5, friction=1.0, foreach=foreach)
+    opt = LangevinOptimizer(groups, dt=0.1, temperature=0.5, friction=1.0, foreach=foreach, noise=noise)
     return opt, [a, b, c]
 
 
@@ -190,11 +190,13 @@ def _steps(opt, params, n: int) -> None:
         opt.step()
 
 
+@pytest.mark.parametrize("noise", ["philox", "torch"])
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
-def test_seed_determinism_and_exact_resume(dtype):
-    opt1, p1 = _two_group_setup(dtype)
-    opt2, p2 = _two_group_setup(dtype)
-    opt3, p3 = _two_group_setup(dtype, seed=1)
+def test_seed_determinism_and_exact_resume(dtype, noise):
+    opt1, p1 = _two_group_setup(dtype, noise=noise)
+    opt2, p2 = _two_group_setup(dtype, noise=noise)
+    opt3, p3 = _two_group_setup(dtype, seed=1, noise=noise)
+    assert opt1.noise_stream == noise
     for opt, ps in ((opt1, p1), (opt2, p2), (opt3, p3)):
         _steps(opt, ps, 7)
     assert all(torch.equal(u, w) for u, w in zip(p1, p2))
@@ -205,7 +207,7 @@ def test_seed_determinism_and_exact_resume(dtype):
     saved = [p.detach().clone() for p in p1]
     _steps(opt1, p1, 5)
 
-    fresh, q = _two_group_setup(dtype, seed=123)
+    fresh, q = _two_group_setup(dtype, seed=123, noise="torch" if noise == "philox" else "philox")  # the state brings its stream
     with torch.no_grad():
         for p, s in zip(q, saved):
             p.copy_(s)
@@ -215,6 +217,7 @@ def test_seed_determinism_and_exact_resume(dtype):
     for u, w in zip(p1, q):
         assert torch.equal(u, w)
         assert torch.equal(opt1.state[u]["velocity"], fresh.state[w]["velocity"])
+    assert fresh.noise_stream == noise
 
 
 def test_load_state_dict_without_generator_is_rejected():

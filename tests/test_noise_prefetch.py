@@ -10,12 +10,12 @@ import torch
 from tdlm_lightning.optim import LangevinOptimizer, noise
 
 
-def _setup(prefetch: bool):
+def _setup(prefetch: bool, stream: str):
     torch.manual_seed(0)
     a = torch.nn.Parameter(torch.rand(40, 30, dtype=torch.float64) * 2 - 1)
     b = torch.nn.Parameter(torch.rand(50, dtype=torch.float32) * 2 - 1)
     opt = LangevinOptimizer([a, b], dt=0.1, temperature=0.5, friction=1.0, bounds=(-1.0, 1.0),
-                            prefetch_noise=prefetch)
+                            prefetch_noise=prefetch, noise=stream)
     return opt, [a, b]
 
 
@@ -33,9 +33,9 @@ def _finish_draw_ahead(opt: LangevinOptimizer) -> None:
         opt._noise._pending[2].result()
 
 
-def _history(prefetch: bool) -> tuple[list[torch.Tensor], bool]:
+def _history(prefetch: bool, stream: str) -> tuple[list[torch.Tensor], bool]:
     """Everything a run sees while the generator is used around and between prefetched draws."""
-    opt, params = _setup(prefetch)
+    opt, params = _setup(prefetch, stream)
     seen = []
     _steps(opt, params, 3)
     in_flight = opt._noise._pending is not None
@@ -54,7 +54,7 @@ def _history(prefetch: bool) -> tuple[list[torch.Tensor], bool]:
     _steps(opt, params, 2)  # c gets no gradient: fewer numbers drawn, the draw ahead is rolled back
     seen += [p.detach().clone() for p in params + [c]] + [opt.state[p]["velocity"].clone() for p in params + [c]]
 
-    resumed, params2 = _setup(prefetch)  # resume from the mid-run checkpoint
+    resumed, params2 = _setup(prefetch, stream)  # resume from the mid-run checkpoint
     with torch.no_grad():
         _steps(resumed, params2, 3)  # reach the same positions as at the save
     saved.seek(0)
@@ -64,10 +64,11 @@ def _history(prefetch: bool) -> tuple[list[torch.Tensor], bool]:
     return seen, in_flight
 
 
-def test_prefetched_noise_gives_the_same_stream_through_resume_resampling_and_shape_changes(monkeypatch):
+@pytest.mark.parametrize("stream", noise.STREAMS)
+def test_prefetched_noise_gives_the_same_stream_through_resume_resampling_and_shape_changes(monkeypatch, stream):
     monkeypatch.setattr(noise, "PREFETCH_MIN_NUMEL", 0)  # the test tensors are small
-    plain, plain_in_flight = _history(prefetch=False)
-    ahead, ahead_in_flight = _history(prefetch=True)
+    plain, plain_in_flight = _history(prefetch=False, stream=stream)
+    ahead, ahead_in_flight = _history(prefetch=True, stream=stream)
     assert not plain_in_flight and ahead_in_flight  # the worker really drew ahead
     assert len(plain) == len(ahead)
     for u, w in zip(plain, ahead):
@@ -75,7 +76,7 @@ def test_prefetched_noise_gives_the_same_stream_through_resume_resampling_and_sh
 
 
 def test_small_draws_are_not_prefetched():
-    opt, params = _setup(prefetch=True)
+    opt, params = _setup(prefetch=True, stream="philox")
     _steps(opt, params, 2)
     assert opt._noise._pending is None  # 1250 numbers: a thread hand-off costs more than the draw
 

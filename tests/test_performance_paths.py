@@ -40,7 +40,7 @@ def test_box_check_skip_is_bit_identical_to_the_sync_free_fold(monkeypatch):
         x = torch.nn.Parameter(torch.rand(2000, generator=torch.Generator().manual_seed(0)) * 2 - 1)
         opt = LangevinOptimizer([x], dt=0.1, temperature=0.05, friction=1.0, bounds=(-1.0, 1.0),
                                 generator=torch.Generator().manual_seed(1), fused_step=False,
-                                prefetch_noise=False, capturable=capturable)
+                                prefetch_noise=False, capturable=capturable, noise="torch")
         for _ in range(50):
             x.grad = -2.0 * x.detach()  # U = -x^2 pushes walkers onto the walls
             opt.step()

@@ -20,7 +20,8 @@ __all__ = ["SOURCE", "FusedStep", "StepParams"]
 
 SOURCE = "optim/fused_step.c"
 SCHEMES = {"baoa": 0, "paper": 1}
-THERMOSTAT_NONE, THERMOSTAT_DAMP, THERMOSTAT_NOISE = 0, 1, 2
+THERMOSTAT_NONE, THERMOSTAT_DAMP, THERMOSTAT_NOISE, THERMOSTAT_PHILOX = 0, 1, 2, 3
+"""THERMOSTAT_PHILOX: the kernel makes the noise itself, from the philox stream (no buffer)."""
 DTYPES = {torch.float32: 0, torch.float64: 1}
 MIN_PER_THREAD = 1 << 16
 """Elements per extra thread below which the kernel stays on one thread (a thread start ~20 us)."""
@@ -32,7 +33,9 @@ class StepParams(ctypes.Structure):
     _fields_ = [("scheme", ctypes.c_int), ("thermostat", ctypes.c_int), ("walls", ctypes.c_int),
                 ("kick", ctypes.c_double), ("drift", ctypes.c_double), ("damping", ctypes.c_double),
                 ("low", ctypes.c_double), ("high", ctypes.c_double),
-                ("lo_in", ctypes.c_double), ("hi_in", ctypes.c_double)]
+                ("lo_in", ctypes.c_double), ("hi_in", ctypes.c_double),
+                ("noise_std", ctypes.c_double), ("noise_first", ctypes.c_uint64), ("noise_counter", ctypes.c_uint64),
+                ("noise_key0", ctypes.c_uint32), ("noise_key1", ctypes.c_uint32)]
 
 
 class FusedStep:

@@ -12,10 +12,15 @@
 #include <pthread.h>
 #include <stdint.h>
 
+#include "philox_normal.h"
+
 #define BLOCK 512
 
 enum { SCHEME_BAOA = 0, SCHEME_PAPER = 1 };
-enum { THERMOSTAT_NONE = 0, THERMOSTAT_DAMP = 1, THERMOSTAT_NOISE = 2 };
+/* THERMOSTAT_PHILOX: the noise is made here, block by block, from the counter-based stream of
+ * philox_normal.h (values noise_first + i of step noise_counter, times noise_std), the same
+ * values that stream's fill writes into a buffer for THERMOSTAT_NOISE. */
+enum { THERMOSTAT_NONE = 0, THERMOSTAT_DAMP = 1, THERMOSTAT_NOISE = 2, THERMOSTAT_PHILOX = 3 };
 
 typedef struct {
     int scheme, thermostat, walls;
@@ -23,6 +28,9 @@ typedef struct {
     double drift;    /* dt/2 (baoa) or dt (paper) */
     double damping;
     double low, high, lo_in, hi_in; /* the box and the representable values just inside it */
+    double noise_std;                              /* THERMOSTAT_PHILOX only, as the four below */
+    uint64_t noise_first, noise_counter;
+    uint32_t noise_key0, noise_key1;
 } step_params;
 
 /* `reflect_` (walls.py) for one element that is not strictly inside the box, operation by
@@ -60,13 +68,20 @@ typedef struct {
     }
 
 #define DEFINE_STEP(T, FMA)                                                                    \
-    static void thermostat_##T(T *v, const T *noise, long n, T damping, int mode) {           \
-        if (mode == THERMOSTAT_NOISE)                                                          \
+    static void thermostat_##T(T *v, const T *noise, long n, T damping, const step_params *p, uint64_t first) { \
+        if (p->thermostat == THERMOSTAT_NOISE) {                                               \
             for (long i = 0; i < n; i++) v[i] = FMA(v[i], damping, noise[i]);                  \
-        else if (mode == THERMOSTAT_DAMP)                                                      \
+        } else if (p->thermostat == THERMOSTAT_PHILOX) {                                       \
+            float z[BLOCK];                                                                    \
+            const T std = (T)p->noise_std;                                                     \
+            philox_normal_range(z, n, first, p->noise_counter, p->noise_key0, p->noise_key1);  \
+            for (long i = 0; i < n; i++) v[i] = FMA(v[i], damping, (T)z[i] * std);             \
+        } else if (p->thermostat == THERMOSTAT_DAMP) {                                         \
             for (long i = 0; i < n; i++) v[i] = v[i] * damping;                                \
+        }                                                                                      \
     }                                                                                          \
-    static void step_range_##T(T *x, T *v, const T *g, const T *noise, long n, const step_params *p) { \
+    static void step_range_##T(T *x, T *v, const T *g, const T *noise, long n, const step_params *p, \
+                               uint64_t first) {                                               \
         const T kick = (T)p->kick, h = (T)p->drift, damping = (T)p->damping;                   \
         const T low = (T)p->low, high = (T)p->high, lo_in = (T)p->lo_in, hi_in = (T)p->hi_in;  \
         const T inv2w = (T)(0.5 / (p->high - p->low)), m2w = (T)(-2.0 * (p->high - p->low));   \
@@ -77,10 +92,10 @@ typedef struct {
             if (p->scheme == SCHEME_BAOA) {                                                    \
                 for (long i = 0; i < m; i++) vb[i] = FMA(gb[i], kick, vb[i]);                  \
                 drift_##T(xb, vb, m, h, p, low, high, inv2w, m2w, lo_in, hi_in);               \
-                thermostat_##T(vb, nb, m, damping, p->thermostat);                             \
+                thermostat_##T(vb, nb, m, damping, p, first + (uint64_t)start);                \
                 drift_##T(xb, vb, m, h, p, low, high, inv2w, m2w, lo_in, hi_in);               \
             } else {                                                                           \
-                thermostat_##T(vb, nb, m, damping, p->thermostat);                             \
+                thermostat_##T(vb, nb, m, damping, p, first + (uint64_t)start);                \
                 for (long i = 0; i < m; i++) vb[i] = FMA(gb[i], kick, vb[i]);                  \
                 drift_##T(xb, vb, m, h, p, low, high, inv2w, m2w, lo_in, hi_in);               \
             }                                                                                  \
@@ -101,14 +116,15 @@ typedef struct {
     long n;
     const step_params *p;
     int is_double;
+    uint64_t first; /* the stream value of the part's first element (THERMOSTAT_PHILOX) */
 } step_job;
 
 static void *run_job(void *arg) {
     step_job *j = (step_job *)arg;
     if (j->is_double)
-        step_range_double(j->x, j->v, j->g, j->noise, j->n, j->p);
+        step_range_double(j->x, j->v, j->g, j->noise, j->n, j->p, j->first);
     else
-        step_range_float(j->x, j->v, j->g, j->noise, j->n, j->p);
+        step_range_float(j->x, j->v, j->g, j->noise, j->n, j->p, j->first);
     return 0;
 }
 
@@ -131,7 +147,8 @@ void tdlm_langevin_step(int is_double, void *x, void *v, const void *g, const vo
     for (long begin = 0; begin < n && n_jobs < n_threads; begin += per, n_jobs++) {
         long len = n - begin < per ? n - begin : per;
         jobs[n_jobs] = (step_job){(char *)x + begin * size, (char *)v + begin * size, (const char *)g + begin * size,
-                                  noise ? (const char *)noise + begin * size : 0, len, p, is_double};
+                                  noise ? (const char *)noise + begin * size : 0, len, p, is_double,
+                                  p->noise_first + (uint64_t)begin};
     }
     for (int t = 1; t < n_jobs; t++) /* the calling thread does the first part */
         started[t] = pthread_create(&threads[t], 0, run_job, &jobs[t]) == 0;

@@ -20,7 +20,7 @@ from torch import Tensor
 
 from tdlm_lightning import native
 from tdlm_lightning.optim import fused
-from tdlm_lightning.optim.noise import NoisePlan, NoiseSource, plan_of
+from tdlm_lightning.optim.noise import STREAMS, NoisePlan, NoiseSource, plan_of
 from tdlm_lightning.optim.packing import FlatSpans, pack
 from tdlm_lightning.optim.walls import Workspace, interior, reflect_, reflect_once_, reflect_workspace
 
@@ -231,12 +231,14 @@ def _same(a: Tensor, b: Tensor) -> bool:
 def fused_step_mismatch(kernel: fused.FusedStep) -> str | None:
     """The first probe on which ``kernel`` and the eager step differ (None: bit-identical on all).
 
-    Probes cover both schemes, with noise, damping only and neither, with and without walls,
-    in float32 and float64, through `LangevinOptimizer.step` with the same generator.
+    Probes cover both schemes, with noise (from a buffer of either stream, and made in the kernel
+    from the philox stream), damping only and neither, with and without walls, in float32 and
+    float64, through `LangevinOptimizer.step` with the same generator.
     """
     for dtype in fused.DTYPES:
         for scheme in SCHEMES:
-            for temperature, friction in ((1e-3, 1.0), (0.0, 1.0), (0.0, 0.0)):
+            for temperature, friction, stream in ((1e-3, 1.0, "philox"), (1e-3, 1.0, "torch"), (0.0, 1.0, "philox"),
+                                                  (0.0, 0.0, "philox")):
                 for bounds in ((-1.0, 1.0), None):
                     x, v, grad = _probe(dtype, seed=len(scheme) + int(1e3 * temperature))
                     results = []
@@ -246,7 +248,7 @@ def fused_step_mismatch(kernel: fused.FusedStep) -> str | None:
                         opt = LangevinOptimizer([p], dt=1e-2, temperature=temperature, friction=friction,
                                                 bounds=bounds, scheme=scheme, init_velocity="zero",
                                                 generator=torch.Generator().manual_seed(3), prefetch_noise=False,
-                                                fused_step=False)
+                                                fused_step=False, noise=stream)
                         opt.state[p]["velocity"].copy_(v)
                         opt._fused = kernel_or_none
                         opt.step()
@@ -254,7 +256,7 @@ def fused_step_mismatch(kernel: fused.FusedStep) -> str | None:
                     (x_eager, v_eager), (x_fused, v_fused) = results
                     if not (_same(x_eager, x_fused) and _same(v_eager, v_fused)):
                         return f"{dtype}, scheme {scheme!r}, temperature {temperature}, friction {friction}, " \
-                               f"bounds {bounds}"
+                               f"bounds {bounds}, {stream} noise"
     return None
 
 
@@ -279,6 +281,7 @@ class _PreparedStep:
     fused_calls: list[tuple[Tensor, Tensor, Tensor, Tensor | None, fused.StepParams]] | None = None
     eager_calls: list[tuple[_Hyper, float, list[Tensor], list[Tensor], list[Tensor], list[Tensor] | None]] | None = None
     bound_to: tuple[int, ...] | None = None
+    in_kernel: bool | None = None  # whether the fused kernel makes all the noise itself (decided once)
 
 
 class LangevinOptimizer(torch.optim.Optimizer):
@@ -302,10 +305,15 @@ class LangevinOptimizer(torch.optim.Optimizer):
     None are skipped entirely (position and velocity frozen), as torch optimizers do.
 
     Velocities are ``self.state[p]["velocity"]`` (Maxwell-Boltzmann at the group's kT, or zero,
-    drawn at construction). The noise comes from one ``torch.Generator`` on the parameters'
-    device, seeded from the global torch RNG unless given; its state is saved by
-    ``state_dict()``. Each step draws all its noise in one call per dtype into a preallocated
-    flat buffer; with ``prefetch_noise`` (default: on CPU when another core is usable) large
+    drawn at construction) from one ``torch.Generator`` on the parameters' device, seeded from
+    the global torch RNG unless given. ``noise`` picks the stream of the thermostat's Gaussian
+    noise: ``"philox"`` (default, except where ``capturable``), counter-based with a key drawn
+    from that generator at construction (:mod:`~tdlm_lightning.optim.philox`: value e of step c
+    is a function of key, c and e, made by a compiled fill ~2x faster than ``normal_`` on CPU, or
+    by its torch twin with the same bits), or ``"torch"``, ``normal_`` on the generator. Both
+    states (generator, and key and step counter) are saved by ``state_dict()``, and a loaded state
+    brings its stream with it. Each step draws all its noise in one call per dtype into a
+    preallocated flat buffer; with ``prefetch_noise`` (default: on CPU when another core is usable) large
     draws for the next step run on a worker thread during the caller's force evaluation, with
     the same stream (:class:`~tdlm_lightning.optim.noise.NoiseSource`). ``foreach=None`` uses
     the ``torch._foreach_*`` kernels on CUDA and a plain loop elsewhere; both give the same
@@ -332,6 +340,7 @@ class LangevinOptimizer(torch.optim.Optimizer):
         prefetch_noise: bool | None = None,
         fused_step: bool | None = None,
         capturable: bool | None = None,
+        noise: str | None = None,
     ) -> None:
         if init_velocity not in INIT_VELOCITIES:
             raise ValueError(f"init_velocity must be one of {INIT_VELOCITIES}, got {init_velocity!r}")
@@ -343,9 +352,11 @@ class LangevinOptimizer(torch.optim.Optimizer):
             raise ValueError(f"fused_step must be None, True or False, got {fused_step!r}")
         if capturable is not None and not isinstance(capturable, bool):
             raise ValueError(f"capturable must be None, True or False, got {capturable!r}")
-        if capturable and (fused_step or prefetch_noise):
-            which = "fused_step" if fused_step else "prefetch_noise"
-            raise ValueError(f"capturable=True excludes {which}=True (a CUDA graph cannot capture it)")
+        if noise is not None and noise not in STREAMS:
+            raise ValueError(f"noise must be None or one of {STREAMS}, got {noise!r}")
+        if capturable and (fused_step or prefetch_noise or noise == "philox"):
+            which = "fused_step=True" if fused_step else "prefetch_noise=True" if prefetch_noise else "noise='philox'"
+            raise ValueError(f"capturable=True excludes {which} (a CUDA graph cannot capture it)")
         if generator is not None and not isinstance(generator, torch.Generator):
             raise ValueError(f"generator must be a torch.Generator or None, got {type(generator).__name__}")
         defaults = dict(dt=dt, temperature=temperature, friction=friction, mass=mass, bounds=bounds, scheme=scheme)
@@ -362,7 +373,9 @@ class LangevinOptimizer(torch.optim.Optimizer):
         self.capturable = self._device.type == "cuda" if capturable is None else capturable
         if prefetch_noise is None:  # a worker thread pays off where another core is free
             prefetch_noise = self._device.type == "cpu" and len(os.sched_getaffinity(0)) > 1 and not self.capturable
-        self._noise = NoiseSource(generator, self._device, prefetch=prefetch_noise)
+        if noise is None:  # the counter-based stream, except where a CUDA graph must capture the draw
+            noise = "torch" if self.capturable or self._device.type != "cpu" else "philox"
+        self._noise = NoiseSource(generator, self._device, prefetch=prefetch_noise, stream=noise)
         self._prepared: _PreparedStep | None = None
         self._init_velocity = init_velocity
         self._foreach = self._device.type == "cuda" if foreach is None else foreach
@@ -398,9 +411,16 @@ class LangevinOptimizer(torch.optim.Optimizer):
 
     @property
     def generator(self) -> torch.Generator:
-        """The generator that draws all velocities and noise (any draw ahead of time is undone)."""
+        """The generator that draws all velocities (and the noise, for the torch stream; any draw
+        ahead of time is undone)."""
         assert self._noise is not None
         return self._noise.generator
+
+    @property
+    def noise_stream(self) -> str:
+        """Which noise stream the steps draw: "philox" (counter-based) or "torch" (``normal_``)."""
+        assert self._noise is not None
+        return self._noise.stream
 
     def add_param_group(self, param_group: dict[str, Any]) -> None:
         """Validate and add a group; after construction its velocities are drawn at once."""
@@ -536,31 +556,63 @@ class LangevinOptimizer(torch.optim.Optimizer):
         plan = plan_of([(noisy[i][0].dtype, noisy[i][0].numel(), noisy[i][1]) for idx in by_dtype.values() for i in idx])
         return _PreparedStep(key, plan, groups)
 
-    def _bind(self, prepared: _PreparedStep, buffers: dict[torch.dtype, Tensor]) -> None:
-        """Cut the noise buffers into per-parameter views and split the work into fused and eager calls."""
+    def _bind(self, prepared: _PreparedStep, buffers: dict[torch.dtype, Tensor] | None) -> bool:
+        """Cut the noise buffers into per-parameter views and split the work into fused and eager calls.
+
+        With ``buffers=None`` the fused kernel is to make the noise itself (philox stream): each call
+        is told where its values start in the step's stream. That works only if every noisy tensor
+        goes to the kernel; if one does not, nothing is bound and False is returned."""
         views: dict[int, Tensor] = {}  # id(param) -> its noise
+        firsts: dict[int, int] = {}  # id(param) -> its first value in the step's stream (plan order)
+        first = 0
         for dtype, segments in prepared.noise_plan:
             noisy = [p for _, _, std, params, _ in prepared.groups if std > 0 for p in params if p.dtype == dtype]
-            for p, chunk in zip(noisy, buffers[dtype].split([n for n, _ in segments])):
-                views[id(p)] = chunk.view(p.shape)
-        prepared.fused_calls, prepared.eager_calls = [], []
+            for p, (numel, _) in zip(noisy, segments):
+                firsts[id(p)], first = first, first + numel
+            if buffers is not None:
+                for p, chunk in zip(noisy, buffers[dtype].split([n for n, _ in segments])):
+                    views[id(p)] = chunk.view(p.shape)
+        fused_calls, eager_calls = [], []
         for hyper, damping, std, params, velocities in prepared.groups:
             for idx in _by_dtype(params).values():
                 xs, vs, grads, noise = self._flat_or_lists(
                     [params[i] for i in idx], [velocities[i] for i in idx], [params[i].grad for i in idx],
-                    [views[id(params[i])] for i in idx] if std > 0 else None)
+                    [views[id(params[i])] for i in idx] if std > 0 and buffers is not None else None)
                 rest = []
                 for i, (x, v, g) in enumerate(zip(xs, vs, grads)):
                     n = None if noise is None else noise[i]
                     if self._fused is not None and fused.FusedStep.accepts([x, v, g] if n is None else [x, v, g, n]):
-                        prepared.fused_calls.append((x, v, g, n, self._step_params(hyper, damping, n is not None,
-                                                                                     x.dtype)))
+                        made_here = std > 0 and buffers is None
+                        step_params = self._step_params(hyper, damping, n is not None or made_here, x.dtype)
+                        if made_here:  # the first tensor of a span (or the tensor) owns its first value
+                            step_params = self._philox_params(step_params, std, firsts[id(params[idx[i]])])
+                        fused_calls.append((x, v, g, n, step_params))
+                    elif std > 0 and buffers is None:
+                        return False
                     else:
                         rest.append((x, v, g, n))
                 if rest:
                     xs, vs, grads, ns = (list(t) for t in zip(*rest))
-                    prepared.eager_calls.append((hyper, damping, xs, vs, grads, None if noise is None else ns))
-        prepared.bound_to = tuple(b.data_ptr() for b in buffers.values())
+                    eager_calls.append((hyper, damping, xs, vs, grads, None if noise is None else ns))
+        prepared.fused_calls, prepared.eager_calls = fused_calls, eager_calls
+        prepared.bound_to = () if buffers is None else tuple(b.data_ptr() for b in buffers.values())
+        return True
+
+    def _philox_params(self, base: fused.StepParams, std: float, first: int) -> fused.StepParams:
+        """``base`` (a noisy step's description) with the kernel making its noise: values from ``first``
+        on of the philox stream (the counter is set at each step)."""
+        params = fused.StepParams.from_buffer_copy(base)
+        params.thermostat = fused.THERMOSTAT_PHILOX
+        params.noise_std, params.noise_first = std, first
+        params.noise_key0, params.noise_key1 = self._noise.key
+        return params
+
+    def _noise_in_kernel(self, prepared: _PreparedStep) -> bool:
+        """Let the fused kernel make this step's noise (no buffer, no separate pass) where the
+        stream is philox, nothing is drawn ahead, and every noisy tensor is fused; binds if so."""
+        if self._fused is None or self._noise.stream != "philox" or self._noise.prefetches(prepared.noise_plan):
+            return False
+        return self._bind(prepared, None)
 
     @torch.no_grad()
     def step(self, closure: Callable[[], Any] | None = None) -> Any:
@@ -577,10 +629,16 @@ class LangevinOptimizer(torch.optim.Optimizer):
         prepared = self._prepared
         if prepared is None or key is None or prepared.key != key:
             prepared = self._prepared = self._prepare(key)
-        # All the noise of this step in one draw (per dtype).
-        buffers = self._noise.draw(prepared.noise_plan) if prepared.noise_plan else {}
-        if prepared.bound_to != tuple(b.data_ptr() for b in buffers.values()):
-            self._bind(prepared, buffers)
+        if prepared.in_kernel is None:
+            prepared.in_kernel = bool(prepared.noise_plan) and self._noise_in_kernel(prepared)
+        if prepared.in_kernel:
+            counter = self._noise.counter
+            for *_, params in prepared.fused_calls:
+                params.noise_counter = counter
+        else:  # all the noise of this step in one draw (per dtype)
+            buffers = self._noise.draw(prepared.noise_plan) if prepared.noise_plan else {}
+            if prepared.bound_to != tuple(b.data_ptr() for b in buffers.values()):
+                self._bind(prepared, buffers)
         for x, v, g, n, params in prepared.fused_calls:
             self._fused(x, v, g, n, params)
         for call in prepared.eager_calls:
@@ -676,18 +734,27 @@ class LangevinOptimizer(torch.optim.Optimizer):
         return 2.0 * self.kinetic_energy() / dof
 
     def state_dict(self) -> dict[str, Any]:
-        """The torch optimizer state plus the generator state, for an exact resume."""
+        """The torch optimizer state plus the generator state and the noise stream's, for an exact resume."""
         state = super().state_dict()
         state["generator"] = self._noise.get_state()
+        stream = self._noise.stream_state()
+        if stream is not None:
+            state["noise_stream"] = stream
         return state
 
     def load_state_dict(self, state_dict: dict[str, Any]) -> None:
-        """Restore velocities, groups and the generator, so the noise sequence continues."""
+        """Restore velocities, groups, the generator and the noise stream the state was saved with
+        (a state without ``noise_stream`` continues the torch stream), so the noise sequence continues."""
         state_dict = dict(state_dict)
         if "generator" not in state_dict:
             raise ValueError("state_dict has no 'generator' entry: not saved by a LangevinOptimizer")
         generator_state = state_dict.pop("generator")
+        stream = state_dict.pop("noise_stream", None)
+        if stream is not None and self.capturable:
+            raise ValueError("state_dict continues the 'philox' noise stream, which a capturable optimizer cannot draw")
         super().load_state_dict(state_dict)
         for group in self.param_groups:
             self._pack_velocities(group)
         self._noise.set_state(generator_state)
+        self._noise.set_stream(stream)
+        self._prepared = None  # its calls may hold the old stream's key
