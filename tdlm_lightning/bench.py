@@ -150,14 +150,15 @@ def make_machine(args: argparse.Namespace) -> ThermalMachine:
     return machine
 
 
-def bench_integrator(machine: ThermalMachine, steps: int) -> tuple[float, float, dict[str, int], bool]:
+def bench_integrator(machine: ThermalMachine, steps: int, prefetch_noise: bool | None = None
+                     ) -> tuple[float, float, dict[str, int], LangevinOptimizer]:
     """Seconds per MD step of `integrate` with a standalone optimizer (wall and the calling thread's
-    CPU), the bytes it holds by kind, and whether the fused CPU step ran."""
-    optimizer = machine.make_optimizer()
+    CPU), the bytes it holds by kind, and the optimizer (which says what ran)."""
+    optimizer = machine.make_optimizer(prefetch_noise=prefetch_noise)
     graph = machine.graphed_steps  # its capture and check belong to the warm-up too
     machine.integrate(min(steps, 20) + (0 if graph is None else WARMUP_STEPS + graph.steps), optimizer)
     seconds, cpu = _timed(lambda: machine.integrate(steps, optimizer), machine.S.device)
-    return seconds / steps, cpu / steps, held_memory(machine, optimizer), optimizer.uses_fused_step
+    return seconds / steps, cpu / steps, held_memory(machine, optimizer), optimizer
 
 
 IMAGE_COPIES = ("images_varying",)  # boundary data (the images' varying pixels), not state-sized work
@@ -364,6 +365,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
                         help="MD steps of the (c) run (its measurements at 0, 1, 10, 100, ... cost a fixed time)")
     parser.add_argument("--naive-steps", type=int, default=10, help="MD steps per timing of (a), best of 3")
     parser.add_argument("--threads", type=int, default=None, help="torch intra-op threads (default: torch's)")
+    parser.add_argument("--noise-prefetch", choices=("on", "off"), default="on",
+                        help="(b): draw the next step's noise ahead on a worker thread (the default), or not "
+                             "(then the fused CPU step makes it itself: no noise buffer)")
     parser.add_argument("--skip", default="", help=f"comma-separated paths to skip: {', '.join(SKIPPABLE)}")
     parser.add_argument("--cuda-graph-steps", type=int, default=0,
                         help="(b) and (c) replay blocks of this many MD steps from a CUDA graph (GPU only; 0: off)")
@@ -404,10 +408,12 @@ def main(argv: list[str] | None = None) -> dict[str, float]:
     results: dict[str, float] = {}
     if args.cuda_graph_steps:
         machine.graphed_steps = GraphedSteps(args.cuda_graph_steps)
-    b, b_cpu, held, fused_step = bench_integrator(machine, args.steps)
+    b, b_cpu, held, optimizer = bench_integrator(machine, args.steps, prefetch_noise=args.noise_prefetch == "on")
+    fused_step = optimizer.uses_fused_step
     results["b"], results["b_cpu"] = b, b_cpu
     print(f"fused CPU step: {'on' if fused_step else 'off'}"
-          + ("" if fused_step or machine.S.device.type != "cpu" else f" ({fused_step_problem() or 'turned off'})"))
+          + ("" if fused_step or machine.S.device.type != "cpu" else f" ({fused_step_problem() or 'turned off'})")
+          + f"; noise: {optimizer.noise_stream} stream, {optimizer.noise_path}")
     if machine.graphed_steps is not None:
         graph = machine.graphed_steps
         print(f"CUDA graph of {graph.steps} MD steps in (b): "

@@ -110,3 +110,24 @@ def test_a_run_with_noise_drawn_ahead_resumes_from_its_checkpoint_bit_for_bit(ti
         assert torch.equal(p, q)
     for p, q in zip(plain.trainer.optimizers[0].state.values(), resumed.trainer.optimizers[0].state.values()):
         assert torch.equal(p["velocity"], q["velocity"])
+
+
+def test_the_optimizer_says_where_its_noise_is_made(monkeypatch):
+    opt, params = _setup(prefetch=True, stream="philox")
+    assert opt.noise_path == "no step yet"
+    _steps(opt, params, 2)
+    if opt.uses_fused_step:  # small and fused: the kernel makes the noise, no buffer is kept
+        assert opt.noise_path == "made inside the fused step" and opt._noise.buffers() == []
+    else:
+        assert opt.noise_path == "drawn in the step"
+    monkeypatch.setattr(noise, "PREFETCH_MIN_NUMEL", 0)
+    ahead, params = _setup(prefetch=True, stream="philox")
+    _steps(ahead, params, 2)
+    assert ahead.noise_path == "drawn ahead on a worker thread"
+    plain, params = _setup(prefetch=False, stream="torch")
+    _steps(plain, params, 1)
+    assert plain.noise_path == "drawn in the step" and plain._noise.buffers()
+    for group in plain.param_groups:
+        group["temperature"] = 0.0
+    _steps(plain, params, 1)
+    assert plain.noise_path == "none"

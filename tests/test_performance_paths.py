@@ -135,7 +135,7 @@ def test_benchmark_runs_end_to_end_on_a_tiny_config(capsys):
     assert "(b)/(a)" in out and "(c)/(b)" in out and "replica-steps/s" in out and "main thread busy" in out
     assert "dense-equivalent" in out and "layer-1 products as" in out
     expected = "on" if native.enabled() and langevin.verified_fused_step() is not None else "off"
-    assert f"fused CPU step: {expected}" in out
+    assert f"fused CPU step: {expected}" in out and "noise: philox stream" in out
     # Held memory: state + velocity + force is the floor (3 numbers per degree of freedom).
     n_dof = 2 * 16 * 3 + 3 * 784 + 1 * 3 * 3 + 2 * 3
     assert results["bytes_per_replica"] >= 3 * n_dof * 4

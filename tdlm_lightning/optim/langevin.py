@@ -417,6 +417,19 @@ class LangevinOptimizer(torch.optim.Optimizer):
         return self._noise.generator
 
     @property
+    def noise_path(self) -> str:
+        """Where the last step's noise came from (for reports): "made inside the fused step",
+        "drawn ahead on a worker thread", "drawn in the step", "none" (kT = 0) or "no step yet"."""
+        prepared = self._prepared
+        if prepared is None:
+            return "no step yet"
+        if not prepared.noise_plan:
+            return "none"
+        if prepared.in_kernel:
+            return "made inside the fused step"
+        return "drawn ahead on a worker thread" if self._noise.prefetches(prepared.noise_plan) else "drawn in the step"
+
+    @property
     def noise_stream(self) -> str:
         """Which noise stream the steps draw: "philox" (counter-based) or "torch" (``normal_``)."""
         assert self._noise is not None
