@@ -16,7 +16,7 @@ import torch
 
 from conftest import run_langevin as _run
 
-from tdlm_lightning.optim import LangevinOptimizer, reflect_
+from tdlm_lightning.optim import LangevinOptimizer, philox, reflect_
 from tdlm_lightning.optim.packing import pack
 
 
@@ -218,6 +218,26 @@ def test_seed_determinism_and_exact_resume(dtype, noise):
         assert torch.equal(u, w)
         assert torch.equal(opt1.state[u]["velocity"], fresh.state[w]["velocity"])
     assert fresh.noise_stream == noise
+
+
+@pytest.mark.skipif(philox.verified_philox() is None, reason="no compiled philox fill here")
+def test_philox_is_the_default_where_compiled_and_a_saved_philox_stream_continues_without_it(monkeypatch):
+    opt, params = _two_group_setup(torch.float64)
+    assert opt.noise_stream == "philox"
+    _steps(opt, params, 3)
+    state, saved = copy.deepcopy(opt.state_dict()), [p.detach().clone() for p in params]
+    _steps(opt, params, 4)
+    monkeypatch.setenv("TDLM_NATIVE", "0")  # no compiled kernels: normal_ is the default...
+    fresh, q = _two_group_setup(torch.float64)
+    assert fresh.noise_stream == "torch"
+    with torch.no_grad():
+        for p, s in zip(q, saved):
+            p.copy_(s)
+    with pytest.warns(RuntimeWarning, match="philox"):  # ...but a philox state continues, slowly
+        fresh.load_state_dict(state)
+    _steps(fresh, q, 4)
+    assert fresh.noise_stream == "philox"
+    assert all(torch.equal(u, w) for u, w in zip(params, q))
 
 
 def test_load_state_dict_without_generator_is_rejected():

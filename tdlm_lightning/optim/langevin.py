@@ -10,6 +10,7 @@ from __future__ import annotations
 import math
 import numbers
 import os
+import warnings
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from functools import lru_cache
@@ -19,7 +20,7 @@ import torch
 from torch import Tensor
 
 from tdlm_lightning import native
-from tdlm_lightning.optim import fused
+from tdlm_lightning.optim import fused, philox
 from tdlm_lightning.optim.noise import STREAMS, NoisePlan, NoiseSource, plan_of
 from tdlm_lightning.optim.packing import FlatSpans, pack
 from tdlm_lightning.optim.walls import Workspace, interior, reflect_, reflect_once_, reflect_workspace
@@ -307,10 +308,11 @@ class LangevinOptimizer(torch.optim.Optimizer):
     Velocities are ``self.state[p]["velocity"]`` (Maxwell-Boltzmann at the group's kT, or zero,
     drawn at construction) from one ``torch.Generator`` on the parameters' device, seeded from
     the global torch RNG unless given. ``noise`` picks the stream of the thermostat's Gaussian
-    noise: ``"philox"`` (default, except where ``capturable``), counter-based with a key drawn
-    from that generator at construction (:mod:`~tdlm_lightning.optim.philox`: value e of step c
-    is a function of key, c and e, made by a compiled fill ~2x faster than ``normal_`` on CPU, or
-    by its torch twin with the same bits), or ``"torch"``, ``normal_`` on the generator. Both
+    noise: ``"philox"``, counter-based with a key drawn from that generator at construction
+    (:mod:`~tdlm_lightning.optim.philox`: value e of step c is a function of key, c and e, made
+    by a compiled fill ~2x faster than ``normal_`` on CPU, or by its torch twin with the same
+    bits, ~25x slower), or ``"torch"``, ``normal_`` on the generator. The default is philox on
+    CPU where the compiled fill is available and the step is not ``capturable``, else torch. Both
     states (generator, and key and step counter) are saved by ``state_dict()``, and a loaded state
     brings its stream with it. Each step draws all its noise in one call per dtype into a
     preallocated flat buffer; with ``prefetch_noise`` (default: on CPU when another core is usable) large
@@ -373,8 +375,8 @@ class LangevinOptimizer(torch.optim.Optimizer):
         self.capturable = self._device.type == "cuda" if capturable is None else capturable
         if prefetch_noise is None:  # a worker thread pays off where another core is free
             prefetch_noise = self._device.type == "cpu" and len(os.sched_getaffinity(0)) > 1 and not self.capturable
-        if noise is None:  # the counter-based stream, except where a CUDA graph must capture the draw
-            noise = "torch" if self.capturable or self._device.type != "cpu" else "philox"
+        if noise is None:  # the counter-based stream where it is compiled and no CUDA graph must capture the draw
+            noise = "philox" if self._device.type == "cpu" and not self.capturable and philox.verified_philox() else "torch"
         self._noise = NoiseSource(generator, self._device, prefetch=prefetch_noise, stream=noise)
         self._prepared: _PreparedStep | None = None
         self._init_velocity = init_velocity
@@ -765,6 +767,10 @@ class LangevinOptimizer(torch.optim.Optimizer):
         stream = state_dict.pop("noise_stream", None)
         if stream is not None and self.capturable:
             raise ValueError("state_dict continues the 'philox' noise stream, which a capturable optimizer cannot draw")
+        if stream is not None and self._device.type == "cpu" and philox.verified_philox() is None:
+            warnings.warn("continuing the 'philox' noise stream without its compiled fill "
+                          f"({philox.native.problem(philox.SOURCE) or 'TDLM_NATIVE=0'}): its torch version gives "
+                          "the same numbers ~25x slower than normal_", RuntimeWarning, stacklevel=2)
         super().load_state_dict(state_dict)
         for group in self.param_groups:
             self._pack_velocities(group)
