@@ -61,8 +61,10 @@ class NoiseSource:
 
     @property
     def generator(self) -> torch.Generator:
-        """The generator, at the state it would have with no draw in flight."""
-        self.settle()
+        """The generator, at the state it would have with no draw in flight (a philox draw ahead
+        does not touch it, and is kept)."""
+        if self.stream == "torch":
+            self.settle()
         return self._generator
 
     def get_state(self) -> Tensor:
