@@ -207,7 +207,8 @@ def test_a_run_records_its_first_layer_path_and_a_resume_on_another_path_warns(t
     from tdlm_lightning.run import build_run, execute
 
     execute(build_run(tiny_config("t_max=0.5", "checkpoint.every_steps=0"), tmp_path / "run"))
-    assert json.loads((tmp_path / "run" / "run.json").read_text())["first_layer_path"] == "marked-pixel gathers"
+    info = json.loads((tmp_path / "run" / "run.json").read_text())
+    assert info["first_layer_path"] == "marked-pixel gathers" and info["noise_stream"] == "philox"
     checkpoint = torch.load(tmp_path / "run" / "checkpoints" / "last.ckpt", weights_only=False)
     assert checkpoint["tdlm"]["first_layer_path"] == "marked-pixel gathers"
     with warnings.catch_warnings(record=True) as caught:
@@ -219,4 +220,6 @@ def test_a_run_records_its_first_layer_path_and_a_resume_on_another_path_warns(t
         resumed = build_run(tiny_config("t_max=1.0", "checkpoint.every_steps=0", "ckpt_path=last"), tmp_path / "run")
         execute(resumed)
     assert resumed.machine.md_step == 100
-    assert json.loads((tmp_path / "run" / "run.json").read_text())["first_layer_path"] == "GEMMs over the varying pixels"
+    info = json.loads((tmp_path / "run" / "run.json").read_text())
+    assert info["first_layer_path"] == "GEMMs over the varying pixels"
+    assert info["noise_stream"] == "philox"  # the saved stream goes on
