@@ -12,7 +12,7 @@ from torch.utils.flop_counter import FlopCounterMode
 
 from tdlm_lightning import bench, hamiltonian, native
 from tdlm_lightning.hamiltonian import ForceBuffers, analytic_forces, autograd_forces, layer_energies
-from tdlm_lightning.optim import LangevinOptimizer, langevin, reflect_
+from tdlm_lightning.optim import LangevinOptimizer, langevin, philox, reflect_
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -135,7 +135,8 @@ def test_benchmark_runs_end_to_end_on_a_tiny_config(capsys):
     assert "(b)/(a)" in out and "(c)/(b)" in out and "replica-steps/s" in out and "main thread busy" in out
     assert "dense-equivalent" in out and "layer-1 products as" in out
     expected = "on" if native.enabled() and langevin.verified_fused_step() is not None else "off"
-    assert f"fused CPU step: {expected}" in out and "noise: philox stream" in out
+    stream = "philox" if philox.verified_philox() is not None else "torch"  # torch without compiled kernels
+    assert f"fused CPU step: {expected}" in out and f"noise: {stream} stream" in out
     # Held memory: state + velocity + force is the floor (3 numbers per degree of freedom).
     n_dof = 2 * 16 * 3 + 3 * 784 + 1 * 3 * 3 + 2 * 3
     assert results["bytes_per_replica"] >= 3 * n_dof * 4
