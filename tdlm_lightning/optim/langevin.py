@@ -311,7 +311,7 @@ class LangevinOptimizer(torch.optim.Optimizer):
     noise: ``"philox"``, counter-based with a key drawn from that generator at construction
     (:mod:`~tdlm_lightning.optim.philox`: value e of step c is a function of key, c and e, made
     by a compiled fill ~2x faster than ``normal_`` on CPU, or by its torch twin with the same
-    bits, ~25x slower), or ``"torch"``, ``normal_`` on the generator. The default is philox on
+    bits, 25-33x slower), or ``"torch"``, ``normal_`` on the generator. The default is philox on
     CPU where the compiled fill is available and the step is not ``capturable``, else torch. Both
     states (generator, and key and step counter) are saved by ``state_dict()``, and a loaded state
     brings its stream with it. Each step draws all its noise in one call per dtype into a
@@ -770,7 +770,7 @@ class LangevinOptimizer(torch.optim.Optimizer):
         if stream is not None and self._device.type == "cpu" and philox.verified_philox() is None:
             warnings.warn("continuing the 'philox' noise stream without its compiled fill "
                           f"({philox.native.problem(philox.SOURCE) or 'TDLM_NATIVE=0'}): its torch version gives "
-                          "the same numbers ~25x slower than normal_", RuntimeWarning, stacklevel=2)
+                          "the same numbers 25-33x slower than normal_", RuntimeWarning, stacklevel=2)
         super().load_state_dict(state_dict)
         for group in self.param_groups:
             self._pack_velocities(group)

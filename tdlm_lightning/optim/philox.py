@@ -8,7 +8,7 @@ header says exactly which), so that it is the same bits wherever it is made: the
 
 Why not torch's ``normal_``: on CPU that is mt19937 and Box-Muller at ~3 ns a number, a fifth of
 an MD step at the default run's size and 4 ms a step at the issue's benchmark size on another
-core; the compiled fill makes the same number of values 2x faster (AVX-512; 1.3x with AVX2), and
+core; the compiled fill makes the same number of values 1.9x faster (AVX-512; 1.3x with AVX2), and
 since any range of a step's stream can be made alone, it can be drawn ahead or in pieces with
 no generator state to roll back. The quality is Philox's (Random123: passes BigCrush), checked
 here against its published known-answer vectors; the tails end at sqrt(-2 ln 2^-24) = 5.77
