@@ -9,7 +9,7 @@ import torch
 
 from conftest import needs_fused_step
 from tdlm_lightning import bench, native
-from tdlm_lightning.optim import LangevinOptimizer, fused, langevin
+from tdlm_lightning.optim import LangevinOptimizer, fused, langevin, philox
 
 
 def _optimizer(params, fused_step, **kw):
@@ -148,7 +148,7 @@ def test_the_kernel_split_over_threads_gives_the_same_numbers():
         for _ in range(5):
             p.grad = 4.0 * p.detach()
             opt.step()
-        return p.detach(), opt.state[p]["velocity"]
+        return p.detach(), opt.state[p]["velocity"], opt.noise_path
 
     threads = torch.get_num_threads()
     torch.set_num_threads(2)
@@ -158,3 +158,5 @@ def test_the_kernel_split_over_threads_gives_the_same_numbers():
         torch.set_num_threads(threads)
     assert torch.equal(eager[0], compiled[0]) and torch.equal(eager[1], compiled[1])
     assert (compiled[1] != 0).all()  # from zero velocities: every element was updated, on both threads
+    if philox.verified_philox() is not None:  # each thread made its part of the noise, from its offset
+        assert compiled[2] == "made inside the fused step" and eager[2] == "drawn in the step"
