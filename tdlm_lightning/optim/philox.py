@@ -36,7 +36,8 @@ GROUP = 64
 PhiloxKey = tuple[int, int]
 M0, M1, W0, W1 = 0xD2511F53, 0xCD9E8D57, 0x9E3779B9, 0xBB67AE85
 MASK32 = 0xFFFFFFFF
-# float32 constants exactly as the header writes them.
+# float32 constants exactly as the header writes them; the series in the order its Horner steps use
+# them: 1/9, 1/7, 1/5, 1/3 (atanh); 1/9!, 1/11!, 1/7!, 1/5!, 1/3! (sin); 1/12!, 1/10!, 1/8!, 1/6!, 1/4! (cos).
 LN2, HALF_PI, SQRT2_BITS = float.fromhex("0x1.62e430p-1"), float.fromhex("0x1.921fb6p+0"), 0x3FB504F3
 LOG_SERIES = tuple(float.fromhex(h) for h in ("0x1.c71c72p-4", "0x1.24924ap-3", "0x1.99999ap-3", "0x1.555556p-2"))
 SIN_SERIES = tuple(float.fromhex(h) for h in ("0x1.71de3ap-19", "0x1.ae6456p-26", "0x1.a01a02p-13", "0x1.111112p-7",
