@@ -55,9 +55,13 @@ class NoiseSource:
         self._executor: ThreadPoolExecutor | None = None
         # plan, what identifies the draw (the counter, or the generator state before it), the draw
         self._pending: tuple[NoisePlan, int | Tensor, Future] | None = None
-        self.stream = stream
         self._key: philox.PhiloxKey | None = philox.key_from(generator) if stream == "philox" else None
         self._counter = 0  # philox: the step whose noise `draw` gives next
+
+    @property
+    def stream(self) -> str:
+        """"philox" (a key is set) or "torch"."""
+        return "torch" if self._key is None else "philox"
 
     @property
     def generator(self) -> torch.Generator:
@@ -86,11 +90,11 @@ class NoiseSource:
         """Continue the stream `stream_state` described (None: the torch stream)."""
         self._wait()
         if state is None:
-            self.stream, self._key, self._counter = "torch", None, 0
+            self._key, self._counter = None, 0
             return
         if state.get("kind") != "philox" or len(state.get("key", ())) != 2:
             raise ValueError(f"not a noise stream state: {state!r}")
-        self.stream, self._key, self._counter = "philox", (int(state["key"][0]), int(state["key"][1])), int(state["counter"])
+        self._key, self._counter = (int(state["key"][0]), int(state["key"][1])), int(state["counter"])
 
     def _wait(self) -> tuple[NoisePlan, int | Tensor] | None:
         pending, self._pending = self._pending, None
@@ -116,7 +120,7 @@ class NoiseSource:
         for dtype, segments in plan:
             buf = self._buffers[dtype]
             chunks = buf.split([numel for numel, _ in segments])
-            if self._key is not None:
+            if self.stream == "philox":
                 for chunk, (numel, std) in zip(chunks, segments):
                     philox.fill_(chunk, first, counter, self._key, std)
                     first += numel
@@ -163,7 +167,7 @@ class NoiseSource:
             return
         if self._executor is None:
             self._executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="langevin-noise")
-        before = self._counter if self._key is not None else self._generator.get_state()
+        before = self._counter if self.stream == "philox" else self._generator.get_state()
         self._pending = (plan, before, self._executor.submit(self._fill, plan, self._counter))
 
     def buffers(self) -> list[Tensor]:
