@@ -24,9 +24,11 @@ from typing import NamedTuple
 import torch
 from torch import Tensor
 
+from tdlm_lightning import native
 from tdlm_lightning.force_tail import scale_and_derive_
 from tdlm_lightning.marked_pixels import MarkedPixels, verified_marked_kernel
 from tdlm_lightning.optim.packing import packed_empty_like
+from tdlm_lightning.upper_layers import ALIGNMENT, UpperLayers, verified_upper_kernel
 
 
 class TdlmState(NamedTuple):
@@ -84,10 +86,15 @@ class ForceBuffers:
             self.th_in = torch.empty(M, R * N, **like)         # tanh fields of layer 1, [M, R, N] flat
         else:  # with the zero row and room the kernel's gathers of d need
             self.th_in_storage, self.th_in = self.marked.source_rows()
-        self.th_mid = torch.empty(J_mid.shape[0] * R, M, N, **like)
-        self.products = self._products_scratch(S)
-        self.th_out = torch.empty(R, M, labels.shape[1], **like)
-        self.r_out = torch.empty(R, M, labels.shape[1], **like)  # the last residual (S_L is not free)
+        upper = verified_upper_kernel()
+        self.upper: UpperLayers | None = upper if upper is not None and upper.accepts(S, labels) else None
+        if self.upper is None:
+            self.th_mid = torch.empty(J_mid.shape[0] * R, M, N, **like)
+            self.products = self._products_scratch(S)
+            self.th_out = torch.empty(R, M, labels.shape[1], **like)
+            self.r_out = torch.empty(R, M, labels.shape[1], **like)  # the last residual (S_L is not free)
+        else:
+            self.upper_scratch = self._upper_scratch(S, labels)
         self.norms = torch.empty(n_hidden + 1, R, **like)       # E_l, layer-major
         self.inverse = torch.empty(n_hidden + 1, R, **like)
         self.minus_one = torch.full((), -1.0, **like)
@@ -110,6 +117,23 @@ class ForceBuffers:
         if self.marked is not None:
             return "marked-pixel gathers"
         return "GEMMs" if self.varying is None else "GEMMs over the varying pixels"
+
+    @property
+    def upper_layers_path(self) -> str:
+        """How layers 2..L run: "compiled per replica" (`upper_layers`, roundings of its own) or
+        "batched torch kernels"."""
+        return "batched torch kernels" if self.upper is None else "compiled per replica"
+
+    def _upper_scratch(self, S: Tensor, labels: Tensor) -> Tensor:
+        """Bytes for `upper_layers` on as many threads as kernels have now (at most one per replica;
+        fewer run if they later have more): the first layer's tanh buffer, spent before the upper
+        layers run, where it is large enough, else a buffer of its own."""
+        R, M, N = S.shape[1:]
+        need = min(R, native.kernel_threads()) * self.upper.scratch_bytes(S.dtype, M, N, labels.shape[1])
+        first = self.th_in if self.marked is None else self.th_in_storage
+        if first.numel() * first.element_size() >= need and first.data_ptr() % ALIGNMENT == 0:
+            return first.view(-1).view(torch.uint8)
+        return torch.empty(need, dtype=torch.uint8, device=S.device)
 
     def _products_scratch(self, S: Tensor) -> Tensor | None:
         """Where the down-terms d J are formed before they are added (`add_batched_products_`):
@@ -184,6 +208,8 @@ def analytic_forces(
     # The residuals r_1..r_{L-1} are built in place in grad_S, which they become after scaling.
     th_in = torch.tanh_(out.first_layer_fields(J_in, images)).view(M, R, N)
     torch.sub(S[0], th_in.transpose(0, 1), out=grad_S[0])
+    if out.upper is not None:
+        return _forces_with_upper_kernel(state, images, labels, need_forces, out, th_in)
     x_mid = S[:-1].reshape(n_mid * R, M, N)
     j_mid = J_mid.reshape(n_mid * R, N, N)
     th_mid = torch.tanh_(torch.bmm(x_mid, j_mid.transpose(1, 2), out=out.th_mid))
@@ -214,6 +240,21 @@ def analytic_forces(
     add_batched_products_(grad_S[:-1].view(n_mid * R, M, N), th_mid, j_mid, out.products)
     add_batched_products_(grad_S[-1], th_out, J_out, out.products)
     return energies, out.grads
+
+
+def _forces_with_upper_kernel(state: TdlmState, images: Tensor, labels: Tensor, need_forces: bool,
+                              out: ForceBuffers, th_in: Tensor) -> tuple[Tensor, TdlmState | None]:
+    """The rest of `analytic_forces` once r_1 is in grad_S[0]: layer 1 by torch kernels, then the
+    layers above it by the compiled `upper_layers` (which adds layer 2's down-terms to dE/dS_1)."""
+    n_hidden, R, M, N = state.S.shape
+    grad_S = out.grads.S
+    torch.linalg.vector_norm(grad_S[0].view(R, M * N), dim=1, out=out.norms[0])
+    if need_forces:
+        inverse = torch.reciprocal(out.norms[0], out=out.inverse[0]).nan_to_num_(posinf=0.0)
+        scale_and_derive_(grad_S[0], th_in.transpose(0, 1), inverse, out.minus_one)
+        out.first_layer_weight_gradient(th_in.view(M, R * N), images)
+    out.upper(state, labels, out.grads, out.norms, out.upper_scratch, need_forces)  # th_in is spent
+    return out.norms.T.clone(), out.grads if need_forces else None
 
 
 def add_batched_products_(target: Tensor, a: Tensor, b: Tensor, scratch: Tensor | None) -> None:

@@ -15,13 +15,15 @@ from __future__ import annotations
 
 import math
 import warnings
+from collections.abc import Iterator
+from contextlib import contextmanager
 from typing import Any
 
 import lightning as L
 import torch
 from torch import Tensor, nn
 
-from tdlm_lightning import faults
+from tdlm_lightning import faults, native
 from tdlm_lightning.cuda_graph import GraphedSteps
 from tdlm_lightning.feedforward import accuracy
 from tdlm_lightning.hamiltonian import FORCE_PATHS, ForceBuffers, TdlmState
@@ -40,6 +42,26 @@ def md_steps(t: float, dt: float, key: str = "t") -> int:
     if steps < 0 or not math.isclose(steps * dt, t, rel_tol=1e-9, abs_tol=1e-12):
         raise ValueError(f"{key}={t} is not a non-negative whole number of steps of dt={dt}")
     return steps
+
+
+@contextmanager
+def cores_beside_noise(optimizer: torch.optim.Optimizer) -> Iterator[None]:
+    """Run the block with one torch thread less while ``optimizer`` draws its noise on a worker
+    thread (`LangevinOptimizer.prefetches_noise`), so that torch's OpenMP kernels do not wait for
+    the core the worker holds; the compiled kernels keep all threads (`native.lend_threads`). At
+    the issue's size on two cores: 4.2 ms a step, against 4.8 with one thread for everything and
+    5.7-6.0 with the worker sharing both (`python benchmarks/thread_policy.py`). The choice depends
+    on the optimizer's groups alone, so a resumed run makes it as the first did."""
+    threads = torch.get_num_threads()
+    if threads < 2 or not getattr(optimizer, "prefetches_noise", False):
+        yield
+        return
+    torch.set_num_threads(threads - 1)
+    try:
+        with native.lend_threads(1):
+            yield
+    finally:
+        torch.set_num_threads(threads)
 
 
 class ThermalMachine(L.LightningModule):
@@ -227,15 +249,16 @@ class ThermalMachine(L.LightningModule):
         """
         wrapped = self.optimizers() if optimizer is None else None
         raw = optimizer if optimizer is not None else wrapped.optimizer
-        left = n_steps
-        while left and not self.interrupt_requested:
-            block, key = self._graph_block(raw, left - (wrapped is not None))
-            if block:
-                self.graphed_steps.advance(self, raw, key)
-            else:
-                block = 1
-                self._eager_steps(1, wrapped if (wrapped is not None and left == 1) else raw)
-            left -= block
+        with cores_beside_noise(raw):
+            left = n_steps
+            while left and not self.interrupt_requested:
+                block, key = self._graph_block(raw, left - (wrapped is not None))
+                if block:
+                    self.graphed_steps.advance(self, raw, key)
+                else:
+                    block = 1
+                    self._eager_steps(1, wrapped if (wrapped is not None and left == 1) else raw)
+                left -= block
 
     def _eager_steps(self, n_steps: int, optimizer: Any) -> None:
         """n_steps plain MD steps, leaving the forces at the final state cached."""
@@ -305,13 +328,20 @@ class ThermalMachine(L.LightningModule):
         self.invalidate_forces()
 
     def first_layer_path(self) -> str:
-        """How this machine computes the first layer's products (`ForceBuffers.first_layer_path`): the
-        one choice of kernels that changes the roundings, so a run's trajectory depends on it."""
+        """How this machine computes the first layer's products (`ForceBuffers.first_layer_path`):
+        one of the two choices of kernels that change the roundings, so a run's trajectory depends on it."""
         return self._force_workspace(self.state).first_layer_path
 
+    def upper_layers_path(self) -> str:
+        """How this machine computes layers 2..L (`ForceBuffers.upper_layers_path`): the other such choice."""
+        return self._force_workspace(self.state).upper_layers_path
+
+    def force_paths(self) -> dict[str, str]:
+        """Both choices by name, as run.json and the checkpoint record them."""
+        return {"first_layer_path": self.first_layer_path(), "upper_layers_path": self.upper_layers_path()}
+
     def on_save_checkpoint(self, checkpoint: dict[str, Any]) -> None:
-        checkpoint["tdlm"] = {"md_step": self.md_step, "n_replicas": self.n_replicas,
-                              "first_layer_path": self.first_layer_path()}
+        checkpoint["tdlm"] = {"md_step": self.md_step, "n_replicas": self.n_replicas, **self.force_paths()}
 
     def on_load_checkpoint(self, checkpoint: dict[str, Any]) -> None:
         saved = checkpoint.get("hyper_parameters", {})
@@ -325,10 +355,10 @@ class ThermalMachine(L.LightningModule):
         if meta["n_replicas"] != self.n_replicas:
             # Grow to the checkpoint's replica layout before its tensors are copied in.
             self.spawn_replicas(meta["n_replicas"])
-        saved_path, path = meta.get("first_layer_path"), self.first_layer_path()
-        if saved_path is not None and saved_path != path:
-            warnings.warn(f"the checkpoint was integrated with {saved_path} for the first layer's products and this "
-                          f"run uses {path} (compiled kernels unavailable or TDLM_NATIVE set differently): it "
-                          "continues the same dynamics with other float round-off, not bit for bit", UserWarning,
-                          stacklevel=2)
+        for (key, path), what in zip(self.force_paths().items(), ("the first layer's products", "layers 2..L")):
+            saved_path = meta.get(key)
+            if saved_path is not None and saved_path != path:
+                warnings.warn(f"the checkpoint was integrated with {saved_path} for {what} and this run uses {path} "
+                              "(compiled kernels unavailable or TDLM_NATIVE set differently): it continues the same "
+                              "dynamics with other float round-off, not bit for bit", UserWarning, stacklevel=2)
         self.invalidate_forces()

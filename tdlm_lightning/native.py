@@ -2,7 +2,9 @@
 
 Used where a loop over the state in one pass beats a chain of torch kernels (each a full pass
 through memory) and can round exactly as they do, so the numbers stay those of the eager path;
-the one exception, the first layer's marked-pixel gathers (`marked_pixels`), says so.
+the two exceptions, the first layer's marked-pixel gathers (`marked_pixels`) and the layers above
+it (`upper_layers`), say so. Kernels that run on several threads split their work so that the
+result does not depend on how many (`kernel_threads`).
 A library is compiled with ``$CC`` (else ``cc`` or ``gcc``) for this CPU (``-march=native``)
 into a cache directory, keyed by the source and the local headers it includes, the flags, the
 compiler and the CPU's feature flags (so a shared home directory on a heterogeneous cluster
@@ -22,12 +24,15 @@ import shutil
 import subprocess
 import tempfile
 import warnings
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from functools import lru_cache
 from pathlib import Path
 from typing import NamedTuple, TypeVar
 
-__all__ = ["FLAGS", "Library", "enabled", "load", "load_checked", "problem"]
+import torch
+
+__all__ = ["FLAGS", "Library", "enabled", "kernel_threads", "lend_threads", "load", "load_checked", "problem"]
 
 PACKAGE = Path(__file__).resolve().parent
 FLAGS = ("-O3", "-march=native", "-ffp-contract=off", "-fno-math-errno", "-Wno-psabi", "-fPIC", "-shared")
@@ -37,6 +42,28 @@ FLAGS = ("-O3", "-march=native", "-ffp-contract=off", "-fno-math-errno", "-Wno-p
 def enabled() -> bool:
     """False when ``TDLM_NATIVE=0`` (or ``false``/``off``/``no``) is set: eager torch kernels everywhere."""
     return os.environ.get("TDLM_NATIVE", "1").strip().lower() not in ("0", "false", "off", "no")
+
+
+_lent_threads = 0
+
+
+def kernel_threads() -> int:
+    """Threads a compiled kernel may run on: torch's intra-op count, plus those `lend_threads` lends."""
+    return torch.get_num_threads() + _lent_threads
+
+
+@contextmanager
+def lend_threads(count: int) -> Iterator[None]:
+    """Inside the block compiled kernels may use ``count`` threads more than torch's intra-op count:
+    for a caller that lowered torch's count to leave a core to a helper thread. Torch's OpenMP
+    kernels then wait at their barriers for a descheduled thread; these kernels join their
+    threads once per call, and their results are the same on any number of threads."""
+    global _lent_threads
+    _lent_threads += count
+    try:
+        yield
+    finally:
+        _lent_threads -= count
 
 
 def _cache_dir() -> Path:

@@ -12,7 +12,7 @@ import pytest
 import torch
 from graph_emulation import EmulatedGraphBackend, HostSyncDuringCapture
 
-from tdlm_lightning import bench, cuda_graph, force_tail, hamiltonian, marked_pixels
+from tdlm_lightning import bench, cuda_graph, force_tail, hamiltonian, marked_pixels, upper_layers
 from tdlm_lightning.cuda_graph import WARMUP_STEPS, GraphedSteps
 from tdlm_lightning.optim import LangevinOptimizer
 
@@ -20,18 +20,20 @@ CHUNKS = (3, 23, 1, 17, 40)  # blocks, remainders, a chunk too short for any blo
 
 
 _tail_kernel = force_tail.verified_tail_kernel
+_upper_kernel = upper_layers.checked_upper_kernel  # on any CPU, as the forces use it with AVX-512
 
 
 @pytest.fixture(autouse=True)
 def eager_force_kernels(monkeypatch):
-    """The compiled force tail and marked-pixel gathers (CPU-only; CUDA runs neither) are C calls
-    the emulation cannot record.
+    """The compiled force tail, marked-pixel gathers and upper layers (CPU-only; CUDA runs none of
+    them) are C calls the emulation cannot record.
 
     Left on, the check after capture catches them: the replay misses their work, differs, and the
     machine stays eager (the fallback test below shows the same with a deliberately wrong replay).
     """
     monkeypatch.setattr(force_tail, "verified_tail_kernel", lambda: None)
     monkeypatch.setattr(hamiltonian, "verified_marked_kernel", lambda: None)
+    monkeypatch.setattr(hamiltonian, "verified_upper_kernel", lambda: None)
 
 
 def machine_and_optimizer(graph: GraphedSteps | None = None, device: str = "cpu"):
@@ -179,12 +181,15 @@ def test_no_memory_for_the_check_falls_back_to_the_eager_trajectory(monkeypatch)
     assert_same(graphed, eager)
 
 
-@pytest.mark.parametrize("kernel", ["force tail", "marked-pixel gathers"])
+@pytest.mark.parametrize("kernel", ["force tail", "marked-pixel gathers", "upper layers"])
 def test_work_hidden_from_the_graph_is_caught_by_the_check(monkeypatch, kernel):
     """A C call (a compiled force kernel) is not in the recorded graph: the check must see it."""
     if kernel == "force tail":
         monkeypatch.setattr(force_tail, "verified_tail_kernel", _tail_kernel)
         compiled = force_tail.verified_tail_kernel()
+    elif kernel == "upper layers":
+        monkeypatch.setattr(hamiltonian, "verified_upper_kernel", _upper_kernel)
+        compiled = hamiltonian.verified_upper_kernel()
     else:
         monkeypatch.setattr(hamiltonian, "verified_marked_kernel", marked_pixels.verified_marked_kernel)
         compiled = hamiltonian.verified_marked_kernel()

@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 import torch
 
-from tdlm_lightning import force_tail, native
+from tdlm_lightning import force_tail, hamiltonian, native
 from tdlm_lightning.hamiltonian import ForceBuffers, analytic_forces
 
 needs_tail_kernel = pytest.mark.skipif(
@@ -21,6 +21,7 @@ def _forces(make_state, dtype, monkeypatch, compiled: bool, zero_layer: bool = F
             state.S[1].copy_(torch.tanh(state.S[0] @ state.J_mid[0].transpose(1, 2)))
     if not compiled:
         monkeypatch.setattr(force_tail, "verified_tail_kernel", lambda: None)
+    monkeypatch.setattr(hamiltonian, "verified_upper_kernel", lambda: None)  # the tail's layers run eagerly
     energies, grads = analytic_forces(state, images, labels, out=ForceBuffers(state, images, labels))
     monkeypatch.undo()
     return energies, [g.clone() for g in grads]

@@ -109,8 +109,10 @@ def test_integrate_allocates_nothing_that_persists_per_step():
 def test_matmul_flop_count_matches_torch_counter(make_state, forces, monkeypatch):
     # The autograd reference forward and backward, and the analytic path with its down-terms as
     # bmm's (as for large layers; the counter does not see an in-place baddbmm_). Random images
-    # have no constant pixel to split off.
+    # have no constant pixel to split off. The compiled upper layers, whose products the counter
+    # cannot see, are left out.
     monkeypatch.setattr(hamiltonian, "PRODUCTS_MIN_LAYER", 1)
+    monkeypatch.setattr(hamiltonian, "verified_upper_kernel", lambda: None)
     state, images, labels = make_state(depth=5, replicas=3, n_train=7, width=4, n_input=9)
     with FlopCounterMode(display=False) as counter:
         forces(state, images, labels)

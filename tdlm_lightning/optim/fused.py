@@ -59,6 +59,6 @@ class FusedStep:
     def __call__(self, x: Tensor, v: Tensor, grad: Tensor, noise: Tensor | None, params: StepParams) -> None:
         """x, v <- one step from grad (dE/dx) and noise (already scaled by its std), in place."""
         n = x.numel()
-        threads = max(1, min(torch.get_num_threads(), n // MIN_PER_THREAD))
+        threads = max(1, min(native.kernel_threads(), n // MIN_PER_THREAD))
         self._step(DTYPES[x.dtype], x.data_ptr(), v.data_ptr(), grad.data_ptr(),
                    None if noise is None else noise.data_ptr(), n, ctypes.byref(params), threads)

@@ -1,0 +1,195 @@
+/* The energies and forces of layers 2..L of every replica, replica by replica, in one pass per layer
+ * (see upper_layers.py for why and hamiltonian.analytic_forces for the formulas).
+ *
+ * Per replica and layer (input x [M, n_in], target y [M, n_out], weights J [n_out, n_in]):
+ *   pass 1: h = x J^T row by row, th = tanh(h), r = y - th, E = ||r||;
+ *   pass 2: g = r / E (the layer's own dE/dy), d = (th^2 - 1) g, dE/dJ = d^T x, dE/dx += d J.
+ * A layer's block is 80 kB at M = 2000, N = 10, so the second pass and the next layer read it
+ * from cache; the eager path instead makes about fifteen passes over all layers through memory
+ * and keeps every layer's tanh. Layers go upwards, so a layer adds its down-terms to an input
+ * layer whose own term is already there (g + d J, as the eager path adds them).
+ *
+ * Roundings (fixed by the source, the same on every build: -ffp-contract=off, no reassociation):
+ * each product sum is a chain of fma in index order (over the input unit for h, over the output
+ * unit for d J, over mu for dE/dJ); sum r^2 is taken in double in V lanes (element i in lane
+ * i mod V), the lanes added pairwise; tanh is tanh_poly.h's.
+ * Replicas are independent: threads take contiguous runs of them, and the result does not depend
+ * on how many threads run.
+ */
+#include <math.h>
+#include <pthread.h>
+
+#include "tanh_poly.h"
+
+/* The squares of the V values at d, in double, added to the lanes of acc (value j to lane j). */
+static inline void add_squares_float(const float *d, vdouble acc[2]) {
+    for (int w = 0; w < 2; w++) {
+#if defined(__AVX512F__)
+        const vdouble wide = (vdouble)_mm512_cvtps_pd(_mm256_loadu_ps(d + 8 * w));
+#else
+        vfloat_half half;
+        memcpy(&half, d + 8 * w, sizeof half);
+        const vdouble wide = __builtin_convertvector(half, vdouble);
+#endif
+        acc[w] += wide * wide;
+    }
+}
+
+static inline void add_squares_double(const double *d, vdouble acc[2]) {
+    vdouble v;
+    memcpy(&v, d, sizeof v);
+    acc[0] += v * v;
+}
+
+#define ROWS 8
+/* With AVX-512, float widths 1..16 (one vector) get code of their own, with the width a constant:
+ * 1.36x faster at N = 10. Double, the reference precision, takes the general code, and so does
+ * every build without AVX-512, which `upper_layers.py` leaves unused for speed (2x slower than
+ * with it, and no faster than the torch kernels) but tests: the general code and the
+ * specialised code do the same operations, so they give the same bits. The specialised code is
+ * most of the compile time (11 s with AVX-512; 52 s for AVX2, where it would be 1.6 s without). */
+#define FLOAT_WIDTHS(CASE) \
+    CASE(1) CASE(2) CASE(3) CASE(4) CASE(5) CASE(6) CASE(7) CASE(8) CASE(9) CASE(10) CASE(11) CASE(12) \
+    CASE(13) CASE(14) CASE(15) CASE(16)
+#define NO_WIDTHS(CASE)
+
+/* Whether this build has the AVX-512 registers the kernel is written for (else it is correct but slow). */
+int tdlm_upper_vectorised(void) {
+#if defined(__AVX512F__)
+    return 1;
+#else
+    return 0;
+#endif
+}
+
+typedef struct {
+    const void *S, *J_mid, *J_out, *labels;
+    void *grad_S, *grad_J_mid, *grad_J_out, *norms;
+    long n_hidden, R, M, N, NL;
+    int need_forces;
+} upper_problem;
+
+#define T float
+#define VT vfloat
+#define V 16
+#define VFMA vfma_float
+#define NAME(x) x##_float
+#define TANH tanh_poly_float
+#define VTANH vtanh_poly_float
+#define FMA fmaf
+#if defined(__AVX512F__)
+#define WIDTH_CASES FLOAT_WIDTHS
+#else
+#define WIDTH_CASES NO_WIDTHS
+#endif
+#include "upper_layers_body.h"
+#undef T
+#undef VT
+#undef V
+#undef VFMA
+#undef NAME
+#undef TANH
+#undef VTANH
+#undef FMA
+#undef WIDTH_CASES
+
+#define T double
+#define VT vdouble
+#define V 8
+#define VFMA vfma_double
+#define NAME(x) x##_double
+#define TANH tanh_poly_double
+#define VTANH vtanh_poly_double
+#define FMA fma
+#define WIDTH_CASES NO_WIDTHS
+#include "upper_layers_body.h"
+#undef T
+#undef VT
+#undef V
+#undef VFMA
+#undef NAME
+#undef TANH
+#undef VTANH
+#undef FMA
+#undef WIDTH_CASES
+
+/* Bytes of scratch one thread needs (see `replica`), a multiple of 64. */
+long tdlm_upper_scratch(int is_double, long M, long N, long NL) {
+    const long size = is_double ? sizeof(double) : sizeof(float), lanes = 64 / size;
+    const long wide = N > NL ? N : NL, vectors = (wide + lanes - 1) / lanes * (2 * N + wide);
+    return (vectors * 64 + (M * wide + lanes + M * N + lanes + M * NL) * size + 63) / 64 * 64;
+}
+
+typedef struct {
+    const upper_problem *q;
+    int is_double;
+    long first, last; /* replicas [first, last) */
+    char *scratch;
+} upper_job;
+
+static void *run_job(void *arg) {
+    const upper_job *j = (const upper_job *)arg;
+    for (long a = j->first; a < j->last; a++) {
+        if (j->is_double)
+            replica_double(j->q, a, j->scratch);
+        else
+            replica_float(j->q, a, j->scratch);
+    }
+    return 0;
+}
+
+#define MAX_THREADS 64
+
+/* The entry point. norms is [n_hidden + 1, R], rows 1.. written; grad_S[0] holds layer 1's own
+ * term on entry (when need_forces); scratch holds n_threads * tdlm_upper_scratch(...) bytes,
+ * 64-byte aligned. A part whose thread cannot start runs on the calling thread. */
+void tdlm_upper_layers(int is_double, const upper_problem *q, void *scratch, int n_threads) {
+    if (n_threads < 1) n_threads = 1;
+    if (n_threads > MAX_THREADS) n_threads = MAX_THREADS;
+    if (n_threads > q->R) n_threads = (int)q->R;
+    const long per = (q->R + n_threads - 1) / n_threads;
+    const long stride = tdlm_upper_scratch(is_double, q->M, q->N, q->NL);
+    upper_job jobs[MAX_THREADS];
+    pthread_t threads[MAX_THREADS];
+    int started[MAX_THREADS] = {0};
+    int n_jobs = 0;
+    for (long first = 0; first < q->R; first += per, n_jobs++)
+        jobs[n_jobs] = (upper_job){q, is_double, first, first + per < q->R ? first + per : q->R,
+                                   (char *)scratch + n_jobs * stride};
+    for (int t = 1; t < n_jobs; t++)
+        started[t] = pthread_create(&threads[t], 0, run_job, &jobs[t]) == 0;
+    run_job(&jobs[0]);
+    for (int t = 1; t < n_jobs; t++) {
+        if (started[t])
+            pthread_join(threads[t], 0);
+        else
+            run_job(&jobs[t]);
+    }
+}
+
+/* out = tanh(x) over n values as the layers compute it (vectors of 64 bytes, then lane by lane), for
+ * the tests of its accuracy. */
+void tdlm_tanh_poly(int is_double, const void *x, void *out, long n) {
+    long i = 0;
+    if (is_double) {
+        const double *a = x;
+        double *b = out;
+        for (; i + 8 <= n; i += 8) {
+            vdouble v;
+            memcpy(&v, a + i, sizeof v);
+            v = vtanh_poly_double(v);
+            memcpy(b + i, &v, sizeof v);
+        }
+        for (; i < n; i++) b[i] = tanh_poly_double(a[i]);
+    } else {
+        const float *a = x;
+        float *b = out;
+        for (; i + 16 <= n; i += 16) {
+            vfloat v;
+            memcpy(&v, a + i, sizeof v);
+            v = vtanh_poly_float(v);
+            memcpy(b + i, &v, sizeof v);
+        }
+        for (; i < n; i++) b[i] = tanh_poly_float(a[i]);
+    }
+}
