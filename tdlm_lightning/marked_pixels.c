@@ -17,6 +17,7 @@
  * add(offset, sums, alpha=scale) rounds on CPU (checked at load time).
  */
 #include <math.h>
+#include <pthread.h>
 #include <string.h>
 
 #define GROUP 8
@@ -72,11 +73,61 @@ int tdlm_marked_group(void) { return GROUP; }
 
 long tdlm_marked_lanes(int is_double) { return is_double ? LANES_double : LANES_float; }
 
+/* Groups [g0, g1) on one thread. */
+typedef struct {
+    int is_double;
+    const long *start;
+    const int *idx, *rows;
+    long g0, g1;
+    const void *src;
+    long srow, W;
+    const void *offset;
+    double scale;
+    void *out;
+    long orow, ocol;
+} sums_job;
+
+static void *run_sums(void *arg) {
+    const sums_job *j = (const sums_job *)arg;
+    const long n = j->g1 - j->g0;
+    if (j->is_double)
+        sums_double(j->start + j->g0, j->idx, j->rows + GROUP * j->g0, n, j->src, j->srow, j->W, j->offset,
+                    j->scale, j->out, j->orow, j->ocol);
+    else
+        sums_float(j->start + j->g0, j->idx, j->rows + GROUP * j->g0, n, j->src, j->srow, j->W, j->offset,
+                   (float)j->scale, j->out, j->orow, j->ocol);
+    return 0;
+}
+
+#define MAX_THREADS 64
+
+/* The entry point, on up to n_threads threads, each taking a run of groups with about the same
+ * number of list entries (rows are independent: the split changes no number). A part whose
+ * thread cannot start runs on the calling thread. */
 void tdlm_marked_sums(int is_double, const long *start, const int *idx, const int *rows, long n_groups,
                       const void *src, long srow, long W, const void *offset, double scale, void *out,
-                      long orow, long ocol) {
-    if (is_double)
-        sums_double(start, idx, rows, n_groups, src, srow, W, offset, scale, out, orow, ocol);
-    else
-        sums_float(start, idx, rows, n_groups, src, srow, W, offset, (float)scale, out, orow, ocol);
+                      long orow, long ocol, int n_threads) {
+    if (n_threads < 1) n_threads = 1;
+    if (n_threads > MAX_THREADS) n_threads = MAX_THREADS;
+    if (n_threads > n_groups) n_threads = n_groups > 0 ? (int)n_groups : 1;
+    sums_job jobs[MAX_THREADS];
+    pthread_t threads[MAX_THREADS];
+    int started[MAX_THREADS] = {0};
+    long g = 0;
+    for (int t = 0; t < n_threads; t++) {
+        const long end = start[0] + (start[n_groups] - start[0]) * (t + 1) / n_threads;
+        long g1 = g;
+        while (g1 < n_groups && (t == n_threads - 1 || start[g1 + 1] <= end)) g1++;
+        jobs[t] = (sums_job){is_double, start, idx, rows, g, g1, src, srow, W, offset, scale, out, orow, ocol};
+        g = g1;
+    }
+    for (int t = 1; t < n_threads; t++)
+        started[t] = pthread_create(&threads[t], 0, run_sums, &jobs[t]) == 0;
+    run_sums(&jobs[0]);
+    for (int t = 1; t < n_threads; t++) {
+        if (started[t])
+            pthread_join(threads[t], 0);
+        else
+            run_sums(&jobs[t]);
+    }
 }

@@ -36,6 +36,10 @@ DTYPES = {torch.float32: 0, torch.float64: 1}
 MAX_MARKED_SHARE = 0.35
 """Above this share of marked pixels the GEMMs run instead. Both products, M = 2000, 784 random
 pixels, 80 columns: the gathers 1.8x faster at 20%, 1.5-1.6x at 30-35%, 0.7x at 45%."""
+MIN_ADDS_PER_THREAD = 1 << 21
+"""Row additions per extra thread below which a call stays on one thread (~80 us of work here,
+against ~50 us to start and join a thread): the issue's size (16M a call) splits, the default
+run's (0.4M) does not."""
 
 
 class MarkLists(NamedTuple):
@@ -115,16 +119,18 @@ class MarkedSums:
         self._sums.restype = None
         self._sums.argtypes = [ctypes.c_int, *(ctypes.c_void_p for _ in range(3)), ctypes.c_long, ctypes.c_void_p,
                                ctypes.c_long, ctypes.c_long, ctypes.c_void_p, ctypes.c_double, ctypes.c_void_p,
-                               ctypes.c_long, ctypes.c_long]
+                               ctypes.c_long, ctypes.c_long, ctypes.c_int]
 
     def room(self, dtype: torch.dtype) -> int:
         """Elements a source buffer needs past its zero row (the row after its last)."""
         return self.lanes[dtype]
 
-    def __call__(self, lists: MarkLists, src: Tensor, offset: Tensor, scale: float, out: Tensor) -> None:
+    def __call__(self, lists: MarkLists, src: Tensor, offset: Tensor, scale: float, out: Tensor,
+                 threads: int | None = None) -> None:
         """out[target of list o] = offset + scale * (the sum of the src rows list o names): src [n, W]
         contiguous, followed in its storage by a zero row and `room` more elements (`_with_room`);
-        out [n_out, W] with any strides."""
+        out [n_out, W] with any strides. On ``threads`` threads (default: `native.kernel_threads()`,
+        one per MIN_ADDS_PER_THREAD additions); the result is the same on any number."""
         W = src.shape[1]
         if not (src.is_contiguous() and src.untyped_storage().nbytes() >= (src.storage_offset() + src.numel() + W
                 + self.room(src.dtype)) * src.element_size() and offset.is_contiguous() and offset.numel() == W
@@ -132,9 +138,11 @@ class MarkedSums:
                 and lists.zero == src.shape[0] and lists.n_out <= out.shape[0]):
             raise ValueError("marked sums need lists made for this source and output, a contiguous source with "
                              "its zero row and room after it, and one dtype")
+        if threads is None:
+            threads = max(1, min(native.kernel_threads(), lists.idx.numel() * W // MIN_ADDS_PER_THREAD))
         self._sums(DTYPES[src.dtype], lists.start.data_ptr(), lists.idx.data_ptr(), lists.rows.data_ptr(),
                    lists.start.numel() - 1, src.data_ptr(), W, W, offset.data_ptr(), scale, out.data_ptr(),
-                   out.stride(0), out.stride(1))
+                   out.stride(0), out.stride(1), threads)
 
 
 def _with_room(rows: int, width: int, room: int, dtype: torch.dtype) -> tuple[Tensor, Tensor]:

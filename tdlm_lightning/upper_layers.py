@@ -28,6 +28,9 @@ DTYPES = {torch.float32: 0, torch.float64: 1}
 MAX_WIDTH = 64
 """Widest hidden layer the kernel takes (above it the products are real GEMMs, better left to BLAS)."""
 ALIGNMENT = 64
+MIN_PER_THREAD = 1 << 18
+"""Hidden-spin numbers per extra thread below which a call stays on one thread: a thread's start
+and join (~50 us here) cost more than it saves below that (the default run's 36k stays on one)."""
 
 
 class UpperProblem(ctypes.Structure):
@@ -75,7 +78,8 @@ class UpperLayers:
                  scratch: Tensor, need_forces: bool) -> None:
         """norms[1:] = E_2..E_L; with need_forces, dE/dS_2.., dE/dJ_2.. written and the down-terms of
         layer 2 added to grads.S[0] (which holds layer 1's own term). All tensors contiguous; the
-        threads are `native.kernel_threads()`, at most one per replica and per `scratch_bytes` of scratch."""
+        threads are `native.kernel_threads()`, at most one per replica, per `scratch_bytes` of scratch
+        and per MIN_PER_THREAD hidden spins."""
         S, _, J_mid, J_out = state
         n_hidden, R, M, N = S.shape
         per_thread = self.scratch_bytes(S.dtype, M, N, labels.shape[1])
@@ -83,7 +87,7 @@ class UpperLayers:
         if room < 1 or scratch.data_ptr() % ALIGNMENT:
             raise ValueError(f"the upper-layer scratch ({scratch.numel() * scratch.element_size()} bytes at "
                              f"{scratch.data_ptr():#x}) needs {per_thread} bytes, 64-byte aligned")
-        threads = min(native.kernel_threads(), R, room)
+        threads = max(1, min(native.kernel_threads(), R, room, S.numel() // MIN_PER_THREAD))
         problem = UpperProblem(S.data_ptr(), J_mid.data_ptr(), J_out.data_ptr(), labels.data_ptr(),
                                grads[0].data_ptr(), grads[2].data_ptr(), grads[3].data_ptr(), norms.data_ptr(),
                                n_hidden, R, M, N, labels.shape[1], int(need_forces))

@@ -223,3 +223,20 @@ def test_a_run_records_its_first_layer_path_and_a_resume_on_another_path_warns(t
     info = json.loads((tmp_path / "run" / "run.json").read_text())
     assert info["first_layer_path"] == "GEMMs over the varying pixels"
     assert info["noise_stream"] == "philox"  # the saved stream goes on
+
+
+@needs_kernel
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_any_thread_count_gives_the_same_bits(dtype):
+    g = torch.Generator().manual_seed(5)
+    images = torch.where(torch.rand(203, 50, generator=g) < 0.2, 1.0, 0.0).to(dtype)
+    constant = torch.zeros(50, dtype=torch.bool)
+    marked = MarkedPixels.of(images, constant, 24, KERNEL)
+    J = torch.randn(24, 50, generator=g, dtype=dtype)
+    marked.weights_t.copy_(J.T)
+    outs = []
+    for threads in (1, 2, 3, 7):
+        out = torch.empty(203, 24, dtype=dtype)
+        KERNEL(marked.by_image, marked.weights_t, torch.zeros(24, dtype=dtype), marked.scale, out, threads=threads)
+        outs.append(out)
+    assert all(torch.equal(outs[0], out) for out in outs[1:])
