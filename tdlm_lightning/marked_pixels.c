@@ -73,61 +73,56 @@ int tdlm_marked_group(void) { return GROUP; }
 
 long tdlm_marked_lanes(int is_double) { return is_double ? LANES_double : LANES_float; }
 
-/* Groups [g0, g1) on one thread. */
+/* Threads take runs of CHUNK_GROUPS groups from a shared counter until none is left, so a
+ * thread that is descheduled (the other core busy with the noise worker) leaves its share to
+ * the others; rows are independent, so the result does not depend on who takes which. */
+#define CHUNK_GROUPS 16
+
 typedef struct {
     int is_double;
     const long *start;
     const int *idx, *rows;
-    long g0, g1;
+    long n_groups;
     const void *src;
     long srow, W;
     const void *offset;
     double scale;
     void *out;
     long orow, ocol;
+    long *next; /* the next run to take, shared by the threads */
 } sums_job;
 
 static void *run_sums(void *arg) {
     const sums_job *j = (const sums_job *)arg;
-    const long n = j->g1 - j->g0;
-    if (j->is_double)
-        sums_double(j->start + j->g0, j->idx, j->rows + GROUP * j->g0, n, j->src, j->srow, j->W, j->offset,
-                    j->scale, j->out, j->orow, j->ocol);
-    else
-        sums_float(j->start + j->g0, j->idx, j->rows + GROUP * j->g0, n, j->src, j->srow, j->W, j->offset,
-                   (float)j->scale, j->out, j->orow, j->ocol);
+    for (long c; (c = __atomic_fetch_add(j->next, 1, __ATOMIC_RELAXED)) * CHUNK_GROUPS < j->n_groups;) {
+        const long g0 = c * CHUNK_GROUPS, n = j->n_groups - g0 < CHUNK_GROUPS ? j->n_groups - g0 : CHUNK_GROUPS;
+        if (j->is_double)
+            sums_double(j->start + g0, j->idx, j->rows + GROUP * g0, n, j->src, j->srow, j->W, j->offset,
+                        j->scale, j->out, j->orow, j->ocol);
+        else
+            sums_float(j->start + g0, j->idx, j->rows + GROUP * g0, n, j->src, j->srow, j->W, j->offset,
+                       (float)j->scale, j->out, j->orow, j->ocol);
+    }
     return 0;
 }
 
 #define MAX_THREADS 64
 
-/* The entry point, on up to n_threads threads, each taking a run of groups with about the same
- * number of list entries (rows are independent: the split changes no number). A part whose
- * thread cannot start runs on the calling thread. */
+/* The entry point, on up to n_threads threads (a thread that cannot start leaves its share to
+ * the others). */
 void tdlm_marked_sums(int is_double, const long *start, const int *idx, const int *rows, long n_groups,
                       const void *src, long srow, long W, const void *offset, double scale, void *out,
                       long orow, long ocol, int n_threads) {
     if (n_threads < 1) n_threads = 1;
     if (n_threads > MAX_THREADS) n_threads = MAX_THREADS;
-    if (n_threads > n_groups) n_threads = n_groups > 0 ? (int)n_groups : 1;
-    sums_job jobs[MAX_THREADS];
+    long next = 0;
+    const sums_job job = {is_double, start, idx, rows, n_groups, src, srow, W, offset, scale, out, orow, ocol, &next};
     pthread_t threads[MAX_THREADS];
     int started[MAX_THREADS] = {0};
-    long g = 0;
-    for (int t = 0; t < n_threads; t++) {
-        const long end = start[0] + (start[n_groups] - start[0]) * (t + 1) / n_threads;
-        long g1 = g;
-        while (g1 < n_groups && (t == n_threads - 1 || start[g1 + 1] <= end)) g1++;
-        jobs[t] = (sums_job){is_double, start, idx, rows, g, g1, src, srow, W, offset, scale, out, orow, ocol};
-        g = g1;
-    }
     for (int t = 1; t < n_threads; t++)
-        started[t] = pthread_create(&threads[t], 0, run_sums, &jobs[t]) == 0;
-    run_sums(&jobs[0]);
-    for (int t = 1; t < n_threads; t++) {
+        started[t] = pthread_create(&threads[t], 0, run_sums, (void *)&job) == 0;
+    run_sums((void *)&job);
+    for (int t = 1; t < n_threads; t++)
         if (started[t])
             pthread_join(threads[t], 0);
-        else
-            run_sums(&jobs[t]);
-    }
 }

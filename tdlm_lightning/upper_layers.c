@@ -13,8 +13,8 @@
  * each product sum is a chain of fma in index order (over the input unit for h, over the output
  * unit for d J, over mu for dE/dJ); sum r^2 is taken in double in V lanes (element i in lane
  * i mod V), the lanes added pairwise; tanh is tanh_poly.h's.
- * Replicas are independent: threads take contiguous runs of them, and the result does not depend
- * on how many threads run.
+ * Replicas are independent: threads take them one by one, and the result does not depend on
+ * how many threads run or which takes which.
  */
 #include <math.h>
 #include <pthread.h>
@@ -123,13 +123,15 @@ long tdlm_upper_scratch(int is_double, long M, long N, long NL) {
 typedef struct {
     const upper_problem *q;
     int is_double;
-    long first, last; /* replicas [first, last) */
+    long *next; /* the next replica to take, shared by the threads */
     char *scratch;
 } upper_job;
 
+/* Replicas taken one at a time from the shared counter until none is left: a thread that is
+ * descheduled (the other core busy with the noise worker) leaves its share to the others. */
 static void *run_job(void *arg) {
     const upper_job *j = (const upper_job *)arg;
-    for (long a = j->first; a < j->last; a++) {
+    for (long a; (a = __atomic_fetch_add(j->next, 1, __ATOMIC_RELAXED)) < j->q->R;) {
         if (j->is_double)
             replica_double(j->q, a, j->scratch);
         else
@@ -142,29 +144,25 @@ static void *run_job(void *arg) {
 
 /* The entry point. norms is [n_hidden + 1, R], rows 1.. written; grad_S[0] holds layer 1's own
  * term on entry (when need_forces); scratch holds n_threads * tdlm_upper_scratch(...) bytes,
- * 64-byte aligned. A part whose thread cannot start runs on the calling thread. */
+ * 64-byte aligned. Each replica's result is the same whichever thread takes it. A thread that
+ * cannot start leaves its share to the others. */
 void tdlm_upper_layers(int is_double, const upper_problem *q, void *scratch, int n_threads) {
     if (n_threads < 1) n_threads = 1;
     if (n_threads > MAX_THREADS) n_threads = MAX_THREADS;
     if (n_threads > q->R) n_threads = (int)q->R;
-    const long per = (q->R + n_threads - 1) / n_threads;
     const long stride = tdlm_upper_scratch(is_double, q->M, q->N, q->NL);
+    long next = 0;
     upper_job jobs[MAX_THREADS];
     pthread_t threads[MAX_THREADS];
     int started[MAX_THREADS] = {0};
-    int n_jobs = 0;
-    for (long first = 0; first < q->R; first += per, n_jobs++)
-        jobs[n_jobs] = (upper_job){q, is_double, first, first + per < q->R ? first + per : q->R,
-                                   (char *)scratch + n_jobs * stride};
-    for (int t = 1; t < n_jobs; t++)
+    for (int t = 0; t < n_threads; t++)
+        jobs[t] = (upper_job){q, is_double, &next, (char *)scratch + t * stride};
+    for (int t = 1; t < n_threads; t++)
         started[t] = pthread_create(&threads[t], 0, run_job, &jobs[t]) == 0;
     run_job(&jobs[0]);
-    for (int t = 1; t < n_jobs; t++) {
+    for (int t = 1; t < n_threads; t++)
         if (started[t])
             pthread_join(threads[t], 0);
-        else
-            run_job(&jobs[t]);
-    }
 }
 
 /* out = tanh(x) over n values as the layers compute it (vectors of 64 bytes, then lane by lane), for

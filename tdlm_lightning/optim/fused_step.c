@@ -109,54 +109,54 @@ DEFINE_DRIFT(double, fma)
 DEFINE_STEP(float, fmaf)
 DEFINE_STEP(double, fma)
 
-/* Threads split the array into contiguous parts; the result does not depend on the split. */
+/* Threads take chunks of CHUNK elements from a shared counter until none is left, so a thread
+ * that is descheduled (the other core busy with the noise worker) leaves its share to the
+ * others; the update is elementwise, so the result does not depend on who takes which. */
+#define CHUNK (128 * BLOCK)
+
 typedef struct {
-    void *x, *v;
-    const void *g, *noise;
+    char *x, *v;
+    const char *g, *noise;
     long n;
     const step_params *p;
     int is_double;
-    uint64_t first; /* the stream value of the part's first element (THERMOSTAT_PHILOX) */
+    long *next; /* the next chunk to take, shared by the threads */
 } step_job;
 
 static void *run_job(void *arg) {
-    step_job *j = (step_job *)arg;
-    if (j->is_double)
-        step_range_double(j->x, j->v, j->g, j->noise, j->n, j->p, j->first);
-    else
-        step_range_float(j->x, j->v, j->g, j->noise, j->n, j->p, j->first);
+    const step_job *j = (const step_job *)arg;
+    const size_t size = j->is_double ? sizeof(double) : sizeof(float);
+    for (long c; (c = __atomic_fetch_add(j->next, 1, __ATOMIC_RELAXED)) * CHUNK < j->n;) {
+        const long begin = c * CHUNK, len = j->n - begin < CHUNK ? j->n - begin : CHUNK;
+        const long at = begin * (long)size;
+        void *x = j->x + at, *v = j->v + at;
+        const void *g = j->g + at, *noise = j->noise ? j->noise + at : 0;
+        const uint64_t first = j->p->noise_first + (uint64_t)begin; /* THERMOSTAT_PHILOX */
+        if (j->is_double)
+            step_range_double(x, v, g, noise, len, j->p, first);
+        else
+            step_range_float(x, v, g, noise, len, j->p, first);
+    }
     return 0;
 }
 
 #define MAX_THREADS 64
 
 /* The entry point: x, v updated in place from g (dE/dx) and noise (already scaled; may be NULL
- * unless thermostat == THERMOSTAT_NOISE), on up to n_threads threads (a part whose thread
- * cannot start runs on the calling thread). */
+ * unless thermostat == THERMOSTAT_NOISE), on up to n_threads threads (a thread that cannot
+ * start leaves its share to the others). */
 void tdlm_langevin_step(int is_double, void *x, void *v, const void *g, const void *noise, long n,
                         const step_params *p, int n_threads) {
     if (n_threads < 1) n_threads = 1;
     if (n_threads > MAX_THREADS) n_threads = MAX_THREADS;
-    long per = (n + n_threads - 1) / n_threads;
-    per = (per + BLOCK - 1) / BLOCK * BLOCK;
-    size_t size = is_double ? sizeof(double) : sizeof(float);
-    step_job jobs[MAX_THREADS];
+    long next = 0;
+    const step_job job = {x, v, g, noise, n, p, is_double, &next};
     pthread_t threads[MAX_THREADS];
     int started[MAX_THREADS] = {0};
-    int n_jobs = 0;
-    for (long begin = 0; begin < n && n_jobs < n_threads; begin += per, n_jobs++) {
-        long len = n - begin < per ? n - begin : per;
-        jobs[n_jobs] = (step_job){(char *)x + begin * size, (char *)v + begin * size, (const char *)g + begin * size,
-                                  noise ? (const char *)noise + begin * size : 0, len, p, is_double,
-                                  p->noise_first + (uint64_t)begin};
-    }
-    for (int t = 1; t < n_jobs; t++) /* the calling thread does the first part */
-        started[t] = pthread_create(&threads[t], 0, run_job, &jobs[t]) == 0;
-    run_job(&jobs[0]);
-    for (int t = 1; t < n_jobs; t++) {
+    for (int t = 1; t < n_threads; t++)
+        started[t] = pthread_create(&threads[t], 0, run_job, (void *)&job) == 0;
+    run_job((void *)&job);
+    for (int t = 1; t < n_threads; t++)
         if (started[t])
             pthread_join(threads[t], 0);
-        else
-            run_job(&jobs[t]);
-    }
 }
