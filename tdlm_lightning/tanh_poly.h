@@ -38,66 +38,41 @@
     (r) * (1.0 / 3628800 + (r) * (1.0 / 39916800 + (r) * (1.0 / 479001600 + (r) * (1.0 / \
     6227020800))))))))))))))
 
-static inline float tanh_poly_float(float x) {
-    float y = 2 * fabsf(x);
-    y = y > 40.0f ? 40.0f : y; /* NaN > 40 is false: a NaN goes on */
-    const float u = y * TANH_F_INV_LN2 + TANH_F_SHIFT;
-    const float n = u - TANH_F_SHIFT;
-    const float r = (y - n * TANH_F_LN2_HI) - n * TANH_F_LN2_LO;
-    const float p = TANH_F_EXPM1(r);
-    uint32_t bits;
-    memcpy(&bits, &u, sizeof bits);
-    bits = (bits - TANH_F_SHIFT_BITS + 127u) << 23;
-    float s;
-    memcpy(&s, &bits, sizeof s);
-    const float em = s * p + (s - 1.0f);
-    return copysignf(em / (em + 2.0f), x);
-}
+/* tanh_poly_T (one lane) and vtanh_poly_T (a VT of lanes of unsigned type VU) for one element
+ * type: P names its constants (TANH_F_..., TANH_D_...), U is the unsigned integer of T's size,
+ * BIAS and MANT T's exponent bias and mantissa bits. Both forms are the same operations. */
+#define DEFINE_TANH_POLY(T, VT, U, VU, P, ABS, COPYSIGN, BIAS, MANT)                                   \
+    static inline T tanh_poly_##T(T x) {                                                             \
+        T y = 2 * ABS(x);                                                                            \
+        y = y > (T)40 ? (T)40 : y; /* NaN > 40 is false: a NaN goes on */                            \
+        const T u = y * TANH_##P##_INV_LN2 + TANH_##P##_SHIFT;                                       \
+        const T n = u - TANH_##P##_SHIFT;                                                            \
+        const T r = (y - n * TANH_##P##_LN2_HI) - n * TANH_##P##_LN2_LO;                             \
+        const T p = TANH_##P##_EXPM1(r);                                                             \
+        U bits;                                                                                      \
+        memcpy(&bits, &u, sizeof bits);                                                              \
+        bits = (bits - TANH_##P##_SHIFT_BITS + BIAS) << MANT;                                        \
+        T s;                                                                                         \
+        memcpy(&s, &bits, sizeof s);                                                                 \
+        const T em = s * p + (s - (T)1);                                                             \
+        return COPYSIGN(em / (em + (T)2), x);                                                        \
+    }                                                                                                \
+    static inline VT vtanh_poly_##T(VT x) {                                                          \
+        const VU sign_bit = (VU){0} + ((U)1 << (8 * sizeof(U) - 1)), xb = (VU)x;                     \
+        VT y = (VT)(xb & ~sign_bit);                                                                 \
+        y = y + y;                                                                                   \
+        const VU big = y > (T)40;                                                                    \
+        y = (VT)((big & (VU)((T)40 - (VT){0})) | (~big & (VU)y));                                    \
+        const VT u = y * TANH_##P##_INV_LN2 + TANH_##P##_SHIFT;                                      \
+        const VT n = u - TANH_##P##_SHIFT;                                                           \
+        const VT r = (y - n * TANH_##P##_LN2_HI) - n * TANH_##P##_LN2_LO;                            \
+        const VT p = TANH_##P##_EXPM1(r);                                                            \
+        const VT s = (VT)(((VU)u - TANH_##P##_SHIFT_BITS + BIAS) << MANT);                           \
+        const VT em = s * p + (s - (T)1);                                                            \
+        return (VT)((VU)(em / (em + (T)2)) | (xb & sign_bit));                                       \
+    }
 
-static inline vfloat vtanh_poly_float(vfloat x) {
-    const vuint32 sign_bit = (vuint32){0} + 0x80000000u, xb = (vuint32)x;
-    vfloat y = (vfloat)(xb & ~sign_bit);
-    y = y + y;
-    const vuint32 big = y > 40.0f;
-    y = (vfloat)((big & (vuint32)(40.0f - (vfloat){0})) | (~big & (vuint32)y));
-    const vfloat u = y * TANH_F_INV_LN2 + TANH_F_SHIFT;
-    const vfloat n = u - TANH_F_SHIFT;
-    const vfloat r = (y - n * TANH_F_LN2_HI) - n * TANH_F_LN2_LO;
-    const vfloat p = TANH_F_EXPM1(r);
-    const vfloat s = (vfloat)(((vuint32)u - TANH_F_SHIFT_BITS + 127u) << 23);
-    const vfloat em = s * p + (s - 1.0f);
-    return (vfloat)((vuint32)(em / (em + 2.0f)) | (xb & sign_bit));
-}
-
-static inline double tanh_poly_double(double x) {
-    double y = 2 * fabs(x);
-    y = y > 40.0 ? 40.0 : y;
-    const double u = y * TANH_D_INV_LN2 + TANH_D_SHIFT;
-    const double n = u - TANH_D_SHIFT;
-    const double r = (y - n * TANH_D_LN2_HI) - n * TANH_D_LN2_LO;
-    const double p = TANH_D_EXPM1(r);
-    uint64_t bits;
-    memcpy(&bits, &u, sizeof bits);
-    bits = (bits - TANH_D_SHIFT_BITS + 1023u) << 52;
-    double s;
-    memcpy(&s, &bits, sizeof s);
-    const double em = s * p + (s - 1.0);
-    return copysign(em / (em + 2.0), x);
-}
-
-static inline vdouble vtanh_poly_double(vdouble x) {
-    const vuint64 sign_bit = (vuint64){0} + 0x8000000000000000ull, xb = (vuint64)x;
-    vdouble y = (vdouble)(xb & ~sign_bit);
-    y = y + y;
-    const vuint64 big = y > 40.0;
-    y = (vdouble)((big & (vuint64)(40.0 - (vdouble){0})) | (~big & (vuint64)y));
-    const vdouble u = y * TANH_D_INV_LN2 + TANH_D_SHIFT;
-    const vdouble n = u - TANH_D_SHIFT;
-    const vdouble r = (y - n * TANH_D_LN2_HI) - n * TANH_D_LN2_LO;
-    const vdouble p = TANH_D_EXPM1(r);
-    const vdouble s = (vdouble)(((vuint64)u - TANH_D_SHIFT_BITS + 1023u) << 52);
-    const vdouble em = s * p + (s - 1.0);
-    return (vdouble)((vuint64)(em / (em + 2.0)) | (xb & sign_bit));
-}
+DEFINE_TANH_POLY(float, vfloat, uint32_t, vuint32, F, fabsf, copysignf, 127u, 23)
+DEFINE_TANH_POLY(double, vdouble, uint64_t, vuint64, D, fabs, copysign, 1023u, 52)
 
 #endif

@@ -83,15 +83,6 @@ typedef struct {
 #define WIDTH_CASES NO_WIDTHS
 #endif
 #include "upper_layers_body.h"
-#undef T
-#undef VT
-#undef V
-#undef VFMA
-#undef NAME
-#undef TANH
-#undef VTANH
-#undef FMA
-#undef WIDTH_CASES
 
 #define T double
 #define VT vdouble
@@ -103,15 +94,6 @@ typedef struct {
 #define FMA fma
 #define WIDTH_CASES NO_WIDTHS
 #include "upper_layers_body.h"
-#undef T
-#undef VT
-#undef V
-#undef VFMA
-#undef NAME
-#undef TANH
-#undef VTANH
-#undef FMA
-#undef WIDTH_CASES
 
 /* Bytes of scratch one thread needs (see `replica`), a multiple of 64. */
 long tdlm_upper_scratch(int is_double, long M, long N, long NL) {
@@ -168,26 +150,8 @@ void tdlm_upper_layers(int is_double, const upper_problem *q, void *scratch, int
 /* out = tanh(x) over n values as the layers compute it (vectors of 64 bytes, then lane by lane), for
  * the tests of its accuracy. */
 void tdlm_tanh_poly(int is_double, const void *x, void *out, long n) {
-    long i = 0;
-    if (is_double) {
-        const double *a = x;
-        double *b = out;
-        for (; i + 8 <= n; i += 8) {
-            vdouble v;
-            memcpy(&v, a + i, sizeof v);
-            v = vtanh_poly_double(v);
-            memcpy(b + i, &v, sizeof v);
-        }
-        for (; i < n; i++) b[i] = tanh_poly_double(a[i]);
-    } else {
-        const float *a = x;
-        float *b = out;
-        for (; i + 16 <= n; i += 16) {
-            vfloat v;
-            memcpy(&v, a + i, sizeof v);
-            v = vtanh_poly_float(v);
-            memcpy(b + i, &v, sizeof v);
-        }
-        for (; i < n; i++) b[i] = tanh_poly_float(a[i]);
-    }
+    if (is_double)
+        tanh_all_double(x, out, n);
+    else
+        tanh_all_float(x, out, n);
 }

@@ -2,7 +2,8 @@
  *   T       the element type,          VT     its 64-byte vector (V lanes),
  *   NAME(x) x suffixed with the type,  TANH   tanh_poly_float or tanh_poly_double,
  *   FMA     fmaf or fma,               VFMA   the lane-wise FMA of VTs (vectors.h),
- *   VTANH   TANH of a VT,                WIDTH_CASES(CASE) the widths with code of their own.
+ *   VTANH   TANH of a VT,                WIDTH_CASES(CASE) the widths with code of their own,
+ * and undefined at its end.
  * Rows go in groups of ROWS, so that ROWS independent fma chains hide the fma latency.
  */
 
@@ -196,3 +197,21 @@ static void NAME(replica)(const upper_problem *q, long a, char *scratch) {
         NAME(derive)(x, J, th, r, gS + ((m - 1) * R + a) * block, gJ, p, M, N, n_out, NAME(inverse)(E), Jp, G);
     }
 }
+
+/* out = TANH(x) over n values as the layers take it: V at a time, then lane by lane. */
+static void NAME(tanh_all)(const T *x, T *out, long n) {
+    long i = 0;
+    for (; i + V <= n; i += V) NAME(store)(out + i, VTANH(NAME(load)(x + i)));
+    for (; i < n; i++) out[i] = TANH(x[i]);
+}
+
+/* The parameters go, so that the next type can define them anew. */
+#undef T
+#undef VT
+#undef V
+#undef VFMA
+#undef NAME
+#undef TANH
+#undef VTANH
+#undef FMA
+#undef WIDTH_CASES
