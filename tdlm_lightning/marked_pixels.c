@@ -17,8 +17,9 @@
  * add(offset, sums, alpha=scale) rounds on CPU (checked at load time).
  */
 #include <math.h>
-#include <pthread.h>
 #include <string.h>
+
+#include "threads.h"
 
 #define GROUP 8
 #define VECTOR_BYTES 64
@@ -106,23 +107,11 @@ static void *run_sums(void *arg) {
     return 0;
 }
 
-#define MAX_THREADS 64
-
-/* The entry point, on up to n_threads threads (a thread that cannot start leaves its share to
- * the others). */
+/* The entry point, on up to n_threads threads (threads.h). */
 void tdlm_marked_sums(int is_double, const long *start, const int *idx, const int *rows, long n_groups,
                       const void *src, long srow, long W, const void *offset, double scale, void *out,
                       long orow, long ocol, int n_threads) {
-    if (n_threads < 1) n_threads = 1;
-    if (n_threads > MAX_THREADS) n_threads = MAX_THREADS;
     long next = 0;
-    const sums_job job = {is_double, start, idx, rows, n_groups, src, srow, W, offset, scale, out, orow, ocol, &next};
-    pthread_t threads[MAX_THREADS];
-    int started[MAX_THREADS] = {0};
-    for (int t = 1; t < n_threads; t++)
-        started[t] = pthread_create(&threads[t], 0, run_sums, (void *)&job) == 0;
-    run_sums((void *)&job);
-    for (int t = 1; t < n_threads; t++)
-        if (started[t])
-            pthread_join(threads[t], 0);
+    sums_job job = {is_double, start, idx, rows, n_groups, src, srow, W, offset, scale, out, orow, ocol, &next};
+    run_on_threads(run_sums, &job, 0, n_threads);
 }

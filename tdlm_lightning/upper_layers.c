@@ -17,9 +17,9 @@
  * how many threads run or which takes which.
  */
 #include <math.h>
-#include <pthread.h>
 
 #include "tanh_poly.h"
+#include "threads.h"
 
 /* The squares of the V values at d, in double, added to the lanes of acc (value j to lane j). */
 static inline void add_squares_float(const float *d, vdouble acc[2]) {
@@ -122,12 +122,9 @@ static void *run_job(void *arg) {
     return 0;
 }
 
-#define MAX_THREADS 64
-
 /* The entry point. norms is [n_hidden + 1, R], rows 1.. written; grad_S[0] holds layer 1's own
  * term on entry (when need_forces); scratch holds n_threads * tdlm_upper_scratch(...) bytes,
- * 64-byte aligned. Each replica's result is the same whichever thread takes it. A thread that
- * cannot start leaves its share to the others. */
+ * 64-byte aligned; on up to n_threads threads (threads.h), one scratch part each. */
 void tdlm_upper_layers(int is_double, const upper_problem *q, void *scratch, int n_threads) {
     if (n_threads < 1) n_threads = 1;
     if (n_threads > MAX_THREADS) n_threads = MAX_THREADS;
@@ -135,16 +132,9 @@ void tdlm_upper_layers(int is_double, const upper_problem *q, void *scratch, int
     const long stride = tdlm_upper_scratch(is_double, q->M, q->N, q->NL);
     long next = 0;
     upper_job jobs[MAX_THREADS];
-    pthread_t threads[MAX_THREADS];
-    int started[MAX_THREADS] = {0};
     for (int t = 0; t < n_threads; t++)
         jobs[t] = (upper_job){q, is_double, &next, (char *)scratch + t * stride};
-    for (int t = 1; t < n_threads; t++)
-        started[t] = pthread_create(&threads[t], 0, run_job, &jobs[t]) == 0;
-    run_job(&jobs[0]);
-    for (int t = 1; t < n_threads; t++)
-        if (started[t])
-            pthread_join(threads[t], 0);
+    run_on_threads(run_job, jobs, sizeof jobs[0], n_threads);
 }
 
 /* out = tanh(x) over n values as the layers compute it (vectors of 64 bytes, then lane by lane), for

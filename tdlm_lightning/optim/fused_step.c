@@ -9,9 +9,9 @@
  * Built with -ffp-contract=off, so the compiler adds no contraction of its own.
  */
 #include <math.h>
-#include <pthread.h>
 #include <stdint.h>
 
+#include "../threads.h"
 #include "philox_normal.h"
 
 #define BLOCK 512
@@ -140,23 +140,11 @@ static void *run_job(void *arg) {
     return 0;
 }
 
-#define MAX_THREADS 64
-
 /* The entry point: x, v updated in place from g (dE/dx) and noise (already scaled; may be NULL
- * unless thermostat == THERMOSTAT_NOISE), on up to n_threads threads (a thread that cannot
- * start leaves its share to the others). */
+ * unless thermostat == THERMOSTAT_NOISE), on up to n_threads threads (threads.h). */
 void tdlm_langevin_step(int is_double, void *x, void *v, const void *g, const void *noise, long n,
                         const step_params *p, int n_threads) {
-    if (n_threads < 1) n_threads = 1;
-    if (n_threads > MAX_THREADS) n_threads = MAX_THREADS;
     long next = 0;
-    const step_job job = {x, v, g, noise, n, p, is_double, &next};
-    pthread_t threads[MAX_THREADS];
-    int started[MAX_THREADS] = {0};
-    for (int t = 1; t < n_threads; t++)
-        started[t] = pthread_create(&threads[t], 0, run_job, (void *)&job) == 0;
-    run_job((void *)&job);
-    for (int t = 1; t < n_threads; t++)
-        if (started[t])
-            pthread_join(threads[t], 0);
+    step_job job = {x, v, g, noise, n, p, is_double, &next};
+    run_on_threads(run_job, &job, 0, n_threads);
 }
