@@ -49,9 +49,10 @@ def cores_beside_noise(optimizer: torch.optim.Optimizer) -> Iterator[None]:
     """Run the block with one torch thread less while ``optimizer`` draws its noise on a worker
     thread (`LangevinOptimizer.prefetches_noise`), so that torch's OpenMP kernels do not wait for
     the core the worker holds; the compiled kernels keep all threads (`native.lend_threads`). At
-    the issue's size on two cores: 4.2 ms a step, against 4.8 with one thread for everything and
-    5.7-6.0 with the worker sharing both (`python benchmarks/thread_policy.py`). The choice depends
-    on the optimizer's groups alone, so a resumed run makes it as the first did."""
+    the issue's size on two cores: 4.40 ms a step, against 4.67 with one thread for everything and
+    6.8-7.2 with the worker beside two torch threads (`python benchmarks/thread_policy.py`,
+    docs/performance.md "Threads"). The choice depends on the optimizer's groups alone, so a
+    resumed run makes it as the first did."""
     threads = torch.get_num_threads()
     if threads < 2 or not getattr(optimizer, "prefetches_noise", False):
         yield

@@ -50,13 +50,13 @@ class UpperLayers:
         self._run.restype = None
         self._run.argtypes = [ctypes.c_int, ctypes.POINTER(UpperProblem), ctypes.c_void_p, ctypes.c_int]
         self._scratch = library.handle.tdlm_upper_scratch
+        self._scratch.restype = ctypes.c_long
+        self._scratch.argtypes = [ctypes.c_int, ctypes.c_long, ctypes.c_long, ctypes.c_long]
         self._tanh = library.handle.tdlm_tanh_poly
         self._tanh.restype = None
         self._tanh.argtypes = [ctypes.c_int, ctypes.c_void_p, ctypes.c_void_p, ctypes.c_long]
         self.vectorised = bool(library.handle.tdlm_upper_vectorised())
         """Built with AVX-512, where it beats the torch kernels (without: correct, not used for speed)."""
-        self._scratch.restype = ctypes.c_long
-        self._scratch.argtypes = [ctypes.c_int, ctypes.c_long, ctypes.c_long, ctypes.c_long]
 
     def tanh(self, x: Tensor) -> Tensor:
         """tanh(x) as the kernel computes it (`tanh_poly.h`), for contiguous CPU float32/64 x."""
