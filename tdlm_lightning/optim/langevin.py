@@ -21,7 +21,7 @@ from torch import Tensor
 
 from tdlm_lightning import native
 from tdlm_lightning.optim import fused, philox
-from tdlm_lightning.optim.noise import PREFETCH_MIN_NUMEL, STREAMS, NoisePlan, NoiseSource, plan_of
+from tdlm_lightning.optim.noise import STREAMS, NoisePlan, NoiseSource, plan_of
 from tdlm_lightning.optim.packing import FlatSpans, pack
 from tdlm_lightning.optim.walls import Workspace, interior, reflect_, reflect_once_, reflect_workspace
 
@@ -435,10 +435,10 @@ class LangevinOptimizer(torch.optim.Optimizer):
     def prefetches_noise(self) -> bool:
         """Whether steps draw the next step's noise on a worker thread, which then keeps a core busy
         beside the caller: prefetching is on and the noisy parameters hold at least
-        `PREFETCH_MIN_NUMEL` numbers. A function of the groups alone, known before the first step."""
+        `optim.noise.PREFETCH_MIN_NUMEL` numbers. A function of the groups alone, known before the first step."""
         assert self._noise is not None
         noisy = sum(p.numel() for group in self.param_groups if self._plan(group)[2] > 0 for p in group["params"])
-        return self._noise.prefetch and noisy >= PREFETCH_MIN_NUMEL
+        return self._noise.prefetches_numel(noisy)
 
     @property
     def noise_stream(self) -> str:

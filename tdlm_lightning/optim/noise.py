@@ -157,7 +157,11 @@ class NoiseSource:
 
     def prefetches(self, plan: NoisePlan) -> bool:
         """Whether `consumed` starts drawing the next noise of ``plan`` ahead on the worker."""
-        return self.prefetch and sum(n for _, segments in plan for n, _ in segments) >= PREFETCH_MIN_NUMEL
+        return self.prefetches_numel(sum(n for _, segments in plan for n, _ in segments))
+
+    def prefetches_numel(self, numel: int) -> bool:
+        """Whether a step that draws ``numel`` numbers has the next step's drawn ahead."""
+        return self.prefetch and numel >= PREFETCH_MIN_NUMEL
 
     def consumed(self, plan: NoisePlan) -> None:
         """The noise of `plan` for this step is used (its buffers are free): the stream moves on,
