@@ -365,9 +365,10 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
                         help="MD steps of the (c) run (its measurements at 0, 1, 10, 100, ... cost a fixed time)")
     parser.add_argument("--naive-steps", type=int, default=10, help="MD steps per timing of (a), best of 3")
     parser.add_argument("--threads", type=int, default=None, help="torch intra-op threads (default: torch's)")
-    parser.add_argument("--noise-prefetch", choices=("on", "off"), default="on",
-                        help="(b): draw the next step's noise ahead on a worker thread (the default), or not "
-                             "(then the fused CPU step makes it itself: no noise buffer)")
+    parser.add_argument("--noise-prefetch", choices=("auto", "on", "off"), default="auto",
+                        help="(b): draw the next step's noise ahead on a worker thread, or not (then the fused "
+                             "CPU step makes it itself: no noise buffer), or as the machine chooses (the default, "
+                             "as train.py: off where the compiled kernels carry the step)")
     parser.add_argument("--skip", default="", help=f"comma-separated paths to skip: {', '.join(SKIPPABLE)}")
     parser.add_argument("--cuda-graph-steps", type=int, default=0,
                         help="(b) and (c) replay blocks of this many MD steps from a CUDA graph (GPU only; 0: off)")
@@ -408,7 +409,8 @@ def main(argv: list[str] | None = None) -> dict[str, float]:
     results: dict[str, float] = {}
     if args.cuda_graph_steps:
         machine.graphed_steps = GraphedSteps(args.cuda_graph_steps)
-    b, b_cpu, held, optimizer = bench_integrator(machine, args.steps, prefetch_noise=args.noise_prefetch == "on")
+    prefetch_noise = {"on": True, "off": False}.get(args.noise_prefetch)  # auto: None, the machine's choice
+    b, b_cpu, held, optimizer = bench_integrator(machine, args.steps, prefetch_noise=prefetch_noise)
     fused_step = optimizer.uses_fused_step
     results["b"], results["b_cpu"] = b, b_cpu
     print(f"fused CPU step: {'on' if fused_step else 'off'}"

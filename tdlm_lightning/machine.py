@@ -45,21 +45,29 @@ def md_steps(t: float, dt: float, key: str = "t") -> int:
 
 
 @contextmanager
-def cores_beside_noise(optimizer: torch.optim.Optimizer) -> Iterator[None]:
-    """Run the block with one torch thread less while ``optimizer`` draws its noise on a worker
-    thread (`LangevinOptimizer.prefetches_noise`), so that torch's OpenMP kernels do not wait for
-    the core the worker holds; the compiled kernels keep all threads (`native.lend_threads`). At
-    the issue's size on two cores: 4.40 ms a step, against 4.67 with one thread for everything and
-    6.8-7.2 with the worker beside two torch threads (`python benchmarks/thread_policy.py`,
-    docs/performance.md "Threads"). The choice depends on the optimizer's groups alone, so a
-    resumed run makes it as the first did."""
+def cores_for_the_step(optimizer: torch.optim.Optimizer, kernels_carry_the_step: bool) -> Iterator[None]:
+    """Share the cores between torch's intra-op threads and the compiled kernels while a block of
+    steps runs. Torch's OpenMP threads spin for a while after each parallel operation, so the
+    threads a compiled kernel starts then find their cores taken (at the issue's size on two
+    cores a step without a noise worker took 8.7 ms with torch on both threads, 5.4 ms with torch
+    on one); and a noise worker (`LangevinOptimizer.prefetches_noise`) holds a core of its own.
+    So torch runs on one thread where the compiled kernels carry the step
+    (`ThermalMachine.kernels_carry_the_step`), on one thread less beside a noise worker, and as
+    it was otherwise; the compiled kernels get the rest (`native.lend_threads`), so they keep all
+    the threads. No result depends on a thread count (docs/performance.md, "Threads")."""
     threads = torch.get_num_threads()
-    if threads < 2 or not getattr(optimizer, "prefetches_noise", False):
+    if kernels_carry_the_step:
+        torch_threads = 1
+    elif getattr(optimizer, "prefetches_noise", False):
+        torch_threads = max(1, threads - 1)
+    else:
+        torch_threads = threads
+    if torch_threads == threads:
         yield
         return
-    torch.set_num_threads(threads - 1)
+    torch.set_num_threads(torch_threads)
     try:
-        with native.lend_threads(1):
+        with native.lend_threads(threads - torch_threads):
             yield
     finally:
         torch.set_num_threads(threads)
@@ -228,8 +236,14 @@ class ThermalMachine(L.LightningModule):
 
     def make_optimizer(self, **options: Any) -> LangevinOptimizer:
         """The Langevin integrator of this machine's dynamics; `options` go to LangevinOptimizer
-        (e.g. ``capturable=True``)."""
+        (e.g. ``capturable=True``). Where the compiled kernels carry the step, ``prefetch_noise``
+        defaults to off: the fused update then makes the noise on all the kernels' threads, which
+        is faster than a worker thread competing for the same cores (5.4 against 5.9 ms a step at
+        the issue's size) and holds no noise buffer (a state's worth of memory)."""
         hp = self.hparams
+        if options.get("prefetch_noise") is None and self._compiled_forces() and not options.get("capturable") \
+                and options.get("fused_step") is not False and options.get("noise") in (None, "philox"):
+            options["prefetch_noise"] = False
         return LangevinOptimizer(
             self.parameters(), dt=hp.dt, temperature=hp.temperature, friction=hp.friction, mass=hp.mass,
             bounds=WALLS, scheme=hp.scheme, init_velocity=hp.init_velocity, **options,
@@ -250,7 +264,7 @@ class ThermalMachine(L.LightningModule):
         """
         wrapped = self.optimizers() if optimizer is None else None
         raw = optimizer if optimizer is not None else wrapped.optimizer
-        with cores_beside_noise(raw):
+        with cores_for_the_step(raw, self.kernels_carry_the_step(raw)):
             left = n_steps
             while left and not self.interrupt_requested:
                 block, key = self._graph_block(raw, left - (wrapped is not None))
@@ -332,6 +346,19 @@ class ThermalMachine(L.LightningModule):
         """How this machine computes the first layer's products (`ForceBuffers.first_layer_path`):
         one of the two choices of kernels that change the roundings, so a run's trajectory depends on it."""
         return self._force_workspace(self.state).first_layer_path
+
+    def _compiled_forces(self) -> bool:
+        """Whether the analytic forces run their products in the compiled kernels: the first
+        layer's gathers and the upper layers' pass (False before the boundaries are set)."""
+        if self.hparams.forces != "analytic" or self.images is None:
+            return False
+        buffers = self._force_workspace(self.state)
+        return buffers.marked is not None and buffers.upper is not None
+
+    def kernels_carry_the_step(self, optimizer: torch.optim.Optimizer) -> bool:
+        """Whether a step of ``optimizer`` leaves torch only light work: the forces' products are
+        compiled (`_compiled_forces`) and so is the update (`LangevinOptimizer.uses_fused_step`)."""
+        return bool(getattr(optimizer, "uses_fused_step", False)) and self._compiled_forces()
 
     def upper_layers_path(self) -> str:
         """How this machine computes layers 2..L (`ForceBuffers.upper_layers_path`): the other such choice."""

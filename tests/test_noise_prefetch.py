@@ -7,6 +7,7 @@ import io
 import pytest
 import torch
 
+from tdlm_lightning.machine import ThermalMachine
 from tdlm_lightning.optim import LangevinOptimizer, noise
 
 
@@ -101,6 +102,9 @@ def test_a_run_with_noise_drawn_ahead_resumes_from_its_checkpoint_bit_for_bit(ti
 
     plain = run("plain", 1.0)
     monkeypatch.setattr(noise, "PREFETCH_MIN_NUMEL", 0)
+    # Where the compiled kernels carry the step the machine makes the noise in the fused step
+    # instead; without them (as on a CPU without AVX-512) the run draws ahead.
+    monkeypatch.setattr(ThermalMachine, "_compiled_forces", lambda self: False)
     first = run("ahead", 0.5)
     assert first.trainer.optimizers[0]._noise._pending is not None  # saved with a draw in flight
     resumed = run("ahead", 1.0, "ckpt_path=last")

@@ -4,15 +4,18 @@ from __future__ import annotations
 
 import importlib.util
 import math
+import os
 from pathlib import Path
 
 import pytest
 import torch
 from torch.utils.flop_counter import FlopCounterMode
 
-from tdlm_lightning import bench, hamiltonian, native
+from tdlm_lightning import bench, hamiltonian, native, upper_layers
+from tdlm_lightning import machine as machine_module
 from tdlm_lightning.hamiltonian import ForceBuffers, analytic_forces, autograd_forces, layer_energies
-from tdlm_lightning.optim import LangevinOptimizer, langevin, philox, reflect_
+from tdlm_lightning.marked_pixels import verified_marked_kernel
+from tdlm_lightning.optim import LangevinOptimizer, langevin, noise, philox, reflect_
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -212,3 +215,55 @@ def test_the_force_path_comparison_interleaves_both_paths_in_one_process(capsys)
     lines = capsys.readouterr().out.splitlines()
     assert ratio > 0 and len(lines) == 5 and lines[-1].endswith(f"{ratio:.2f}x")
     assert [line.split()[2] for line in lines[:4]] == ["baseline", "this", "baseline", "this"]
+
+
+def small_machine(seed: int = 0):
+    """A benchmark machine (embedded MNIST images) small enough for a test."""
+    torch.manual_seed(seed)
+    return bench.make_machine(bench.parse_args(["--M", "40", "--N", "5", "--L", "4", "--replicas", "2"]))
+
+
+def test_the_step_shares_the_cores_between_torch_the_kernels_and_the_noise_worker():
+    class Optimizer:
+        def __init__(self, prefetches_noise: bool) -> None:
+            self.prefetches_noise = prefetches_noise
+
+    threads = torch.get_num_threads()
+    try:
+        torch.set_num_threads(4)
+        for worker, carry, torch_threads in ((False, True, 1), (True, True, 1), (True, False, 3), (False, False, 4)):
+            with machine_module.cores_for_the_step(Optimizer(worker), carry):
+                assert (torch.get_num_threads(), native.kernel_threads()) == (torch_threads, 4)
+        with pytest.raises(RuntimeError, match="inside"):
+            with machine_module.cores_for_the_step(Optimizer(False), True):
+                raise RuntimeError("inside")
+        assert (torch.get_num_threads(), native.kernel_threads()) == (4, 4)  # restored, also after an error
+        torch.set_num_threads(1)
+        with machine_module.cores_for_the_step(Optimizer(True), False):
+            assert (torch.get_num_threads(), native.kernel_threads()) == (1, 1)  # one core: nothing to share
+    finally:
+        torch.set_num_threads(threads)
+
+
+@pytest.mark.skipif(not (native.enabled() and upper_layers.checked_upper_kernel() and verified_marked_kernel()
+                         and philox.verified_philox() and langevin.verified_fused_step()),
+                    reason="compiled kernels unavailable or turned off by TDLM_NATIVE")
+def test_where_the_kernels_carry_the_step_the_fused_step_makes_the_noise_on_the_same_trajectory(monkeypatch):
+    monkeypatch.setattr(hamiltonian, "verified_upper_kernel", upper_layers.checked_upper_kernel)  # on any CPU
+    monkeypatch.setattr(noise, "PREFETCH_MIN_NUMEL", 0)  # so that a worker would draw even this small a state
+    carried = small_machine()
+    default = carried.make_optimizer()  # velocities and noise key from the seed, as below
+    drawn_ahead = small_machine()
+    worker = drawn_ahead.make_optimizer(prefetch_noise=True)
+    assert carried.kernels_carry_the_step(default) and not default.prefetches_noise and worker.prefetches_noise
+    carried.integrate(6, default)
+    drawn_ahead.integrate(6, worker)
+    assert (default.noise_path, worker.noise_path) == ("made inside the fused step", "drawn ahead on a worker thread")
+    for a, b in zip(carried.state, drawn_ahead.state):
+        assert torch.equal(a, b)
+    assert default._noise.buffers() == []  # no noise buffer is held
+    monkeypatch.setattr(hamiltonian, "verified_upper_kernel", lambda: None)  # the upper layers in torch
+    plain = small_machine()
+    optimizer = plain.make_optimizer()
+    assert not plain.kernels_carry_the_step(optimizer)
+    assert optimizer.prefetches_noise == (len(os.sched_getaffinity(0)) > 1)  # the optimizer's own default
