@@ -81,7 +81,9 @@ class ForceBuffers:
         self.grads = TdlmState(*packed_empty_like(list(state)))  # back to back, as the machine packs its state
         constant = (images == images[:1]).all(dim=0)
         kernel = verified_marked_kernel() if S.device.type == "cpu" else None
-        self.marked = MarkedPixels.of(images, constant, R * N, kernel)
+        # J_1^T for the gathers in dE/dS, which holds nothing until layer 1's residual is written
+        # after the fields: no buffer of its own where it is large enough.
+        self.marked = MarkedPixels.of(images, constant, R * N, kernel, free=self.grads.S)
         if self.marked is None:
             self.th_in = torch.empty(M, R * N, **like)         # tanh fields of layer 1, [M, R, N] flat
         else:  # with the zero row and room the kernel's gathers of d need

@@ -159,7 +159,7 @@ class MarkedPixels:
     """
 
     def __init__(self, images: Tensor, constant: Tensor, marked_value: float, unmarked_value: float,
-                 width: int, kernel: MarkedSums) -> None:
+                 width: int, kernel: MarkedSums, free: Tensor | None = None) -> None:
         M, n_pixels = images.shape
         dtype = images.dtype
         marks = (images == marked_value) & ~constant
@@ -172,13 +172,27 @@ class MarkedPixels:
         self.by_image = group_lists([np.flatnonzero(row) for row in marks_np], n_pixels, kernel.group)
         pixels = self.varying.tolist()
         self.by_pixel = group_lists([np.flatnonzero(marks_np[:, k]) for k in pixels], M, kernel.group, pixels)
-        self.weights_storage, self.weights_t = _with_room(n_pixels, width, kernel.room(dtype), dtype)  # J_1^T
+        self.weights_storage, self.weights_t = self._transposed_weights(n_pixels, width, dtype, free)  # J_1^T
+        self._zero_row = self.weights_storage[n_pixels * width:(n_pixels + 1) * width]
         self.marks = int(marks.sum())
         self._d_shape = (M, width, dtype)
 
+    def _transposed_weights(self, n_pixels: int, width: int, dtype: torch.dtype, free: Tensor | None
+                            ) -> tuple[Tensor, Tensor]:
+        """Where `fields` puts J^T, with the zero row and room the gathers need: the start of
+        ``free`` where that holds them, else a buffer of its own."""
+        need = (n_pixels + 1) * width + self.kernel.room(dtype)
+        if free is None or not free.is_contiguous() or free.dtype != dtype or free.numel() < need:
+            return _with_room(n_pixels, width, self.kernel.room(dtype), dtype)
+        flat = free.view(-1)
+        return flat[:need], flat[: n_pixels * width].view(n_pixels, width)
+
     @classmethod
-    def of(cls, images: Tensor, constant: Tensor, width: int, kernel: MarkedSums | None) -> MarkedPixels | None:
-        """The marked-pixel products for these images, if they take two values with a rare one."""
+    def of(cls, images: Tensor, constant: Tensor, width: int, kernel: MarkedSums | None,
+           free: Tensor | None = None) -> MarkedPixels | None:
+        """The marked-pixel products for these images, if they take two values with a rare one.
+        ``free``: a CPU buffer the caller does not use while `fields` runs, which can then hold
+        the transposed weights instead of a buffer of their own."""
         if kernel is None or images.device.type != "cpu" or images.dtype not in DTYPES or constant.all():
             return None
         varying = images[:, ~constant]
@@ -190,7 +204,7 @@ class MarkedPixels:
         marked, unmarked = (high, low) if share_high <= 0.5 else (low, high)
         if min(share_high, 1 - share_high) > MAX_MARKED_SHARE:
             return None
-        return cls(images, constant, marked, unmarked, width, kernel)
+        return cls(images, constant, marked, unmarked, width, kernel, free)
 
     def source_rows(self) -> tuple[Tensor, Tensor]:
         """A buffer [M, W] for the d of the weight gradient, with the zero row and room the kernel needs."""
@@ -201,6 +215,7 @@ class MarkedPixels:
         """out [M, W] = S_0 J^T for J [W, n_pixels]; `bias` [W] receives sum_k base_k J_ik."""
         torch.mv(J, self.base, out=bias)
         self.weights_t.copy_(J.T)
+        self._zero_row.zero_()  # what padded list entries point at (a borrowed buffer holds other numbers)
         self.kernel(self.by_image, self.weights_t, bias, self.scale, out)
 
     def weight_gradient(self, d: Tensor, d_sum: Tensor, d_unmarked: Tensor, grad: Tensor) -> None:
@@ -216,7 +231,7 @@ class MarkedPixels:
         return [t for lists in (self.by_image, self.by_pixel) for t in (lists.start, lists.idx, lists.rows)]
 
     def scratch_tensors(self) -> list[Tensor]:
-        """The buffer of the transposed first-layer weights."""
+        """The buffer of the transposed first-layer weights (perhaps a view of the caller's `free`)."""
         return [self.weights_storage]
 
 

@@ -133,6 +133,30 @@ def test_marked_fields_and_weight_gradient_are_the_ordered_sums_bit_for_bit():
 
 
 @needs_kernel
+def test_the_transposed_weights_borrow_the_force_buffer_where_it_holds_them_with_the_same_bits():
+    images = sparse_images(60, 40, "+/-1")
+    constant = (images == images[:1]).all(dim=0)
+    state, labels = state_for(images)
+    J = state.J_in.reshape(-1, images.shape[1])
+    borrowed = ForceBuffers(state, images, labels)
+    assert borrowed.marked.weights_storage.untyped_storage().data_ptr() == borrowed.grads.S.untyped_storage().data_ptr()
+    borrowed.grads.S.fill_(float("nan"))  # what the last step left there, the zero row included, must not count
+    fields = borrowed.first_layer_fields(J, images).clone()
+    own = MarkedPixels.of(images, constant, J.shape[0], KERNEL)
+    assert own.weights_storage.untyped_storage().data_ptr() != borrowed.grads.S.untyped_storage().data_ptr()
+    out, bias = torch.empty_like(fields), torch.empty(J.shape[0], dtype=J.dtype)
+    own.fields(J, bias, out)
+    assert torch.equal(fields, out) and not fields.isnan().any()
+    small = MarkedPixels.of(images, constant, J.shape[0], KERNEL, free=torch.empty(40 * J.shape[0], dtype=J.dtype))
+    assert small.weights_storage.numel() == (40 + 1) * J.shape[0] + KERNEL.room(J.dtype)  # too small: its own
+    energies, grads = analytic_forces(state, images, labels, out=borrowed)
+    ref_energies, ref_grads = autograd_forces(state, images, labels)
+    torch.testing.assert_close(energies, ref_energies, rtol=1e-12, atol=1e-12)
+    for a, b in zip(grads, ref_grads):
+        torch.testing.assert_close(a, b, rtol=1e-11, atol=1e-11)
+
+
+@needs_kernel
 def test_float32_marked_forces_are_the_dense_ones_to_float32_round_off(monkeypatch):
     """The two paths sum in other orders: relative differences of a few float32 ulp (1e-7) times
     the square root of the ~100 terms per sum; 2e-5 of the largest force leaves room, and no bit
