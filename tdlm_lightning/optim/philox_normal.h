@@ -38,22 +38,27 @@ typedef float philox_f32x16 __attribute__((vector_size(64)));
 static inline __attribute__((always_inline)) void philox_group_words(uint64_t g, uint64_t counter, uint32_t k0, uint32_t k1,
                                       philox_u32x16 words[4]) {
 #if defined(__AVX512F__)
-    const __m512i low = _mm512_set1_epi64(0xFFFFFFFFu), m0 = _mm512_set1_epi64(PHILOX_M0),
-                  m1 = _mm512_set1_epi64(PHILOX_M1);
+    /* Only the low 32 bits of each 64-bit lane carry a word: mul_epu32 reads only those, xor
+     * keeps them apart from the high bits, and the final conversion truncates. So the products'
+     * low halves go on unmasked, with their high halves as junk above the word. */
+    const __m512i m0 = _mm512_set1_epi64(PHILOX_M0), m1 = _mm512_set1_epi64(PHILOX_M1);
+    __m512i round_keys[10][2]; /* made once for both halves */
+    for (int r = 0; r < 10; r++) {
+        round_keys[r][0] = _mm512_set1_epi64((uint32_t)(k0 + (uint32_t)r * PHILOX_W0));
+        round_keys[r][1] = _mm512_set1_epi64((uint32_t)(k1 + (uint32_t)r * PHILOX_W1));
+    }
     __m256i half[2][4];
     for (int h = 0; h < 2; h++) { /* blocks 16 g + 8 h .. + 7, one per 64-bit lane */
-        __m512i j = _mm512_add_epi64(_mm512_set1_epi64((long long)(16 * g + 8 * h)),
-                                     _mm512_set_epi64(7, 6, 5, 4, 3, 2, 1, 0));
-        __m512i c0 = _mm512_and_si512(j, low), c1 = _mm512_srli_epi64(j, 32);
+        __m512i c0 = _mm512_add_epi64(_mm512_set1_epi64((long long)(16 * g + 8 * h)),
+                                      _mm512_set_epi64(7, 6, 5, 4, 3, 2, 1, 0)); /* j: low word c0 */
+        __m512i c1 = _mm512_srli_epi64(c0, 32);
         __m512i c2 = _mm512_set1_epi64(counter & 0xFFFFFFFFu), c3 = _mm512_set1_epi64(counter >> 32);
-        uint32_t a = k0, b = k1;
         for (int r = 0; r < 10; r++) {
-            if (r) { a += PHILOX_W0; b += PHILOX_W1; }
             __m512i p0 = _mm512_mul_epu32(c0, m0), p1 = _mm512_mul_epu32(c2, m1);
-            c0 = _mm512_xor_si512(_mm512_xor_si512(_mm512_srli_epi64(p1, 32), c1), _mm512_set1_epi64(a));
-            c2 = _mm512_xor_si512(_mm512_xor_si512(_mm512_srli_epi64(p0, 32), c3), _mm512_set1_epi64(b));
-            c1 = _mm512_and_si512(p1, low);
-            c3 = _mm512_and_si512(p0, low);
+            c0 = _mm512_ternarylogic_epi64(_mm512_srli_epi64(p1, 32), c1, round_keys[r][0], 0x96);
+            c2 = _mm512_ternarylogic_epi64(_mm512_srli_epi64(p0, 32), c3, round_keys[r][1], 0x96);
+            c1 = p1;
+            c3 = p0;
         }
         half[h][0] = _mm512_cvtepi64_epi32(c0); half[h][1] = _mm512_cvtepi64_epi32(c1);
         half[h][2] = _mm512_cvtepi64_epi32(c2); half[h][3] = _mm512_cvtepi64_epi32(c3);
@@ -169,14 +174,27 @@ static inline __attribute__((always_inline)) void philox_box_muller(philox_u32x1
     *z1 = rho * sv;
 }
 
-/* The 64 values of group g, in stream order. */
-static inline void philox_normal_group(uint64_t g, uint64_t counter, uint32_t k0, uint32_t k1, float out[PHILOX_GROUP]) {
-    philox_u32x16 words[4];
-    philox_group_words(g, counter, k0, k1, words);
-    philox_f32x16 z[4];
-    philox_box_muller(words[0], words[1], &z[0], &z[1]);
-    philox_box_muller(words[2], words[3], &z[2], &z[3]);
-    memcpy(out, z, sizeof z);
+/* Groups made at a time. Two give the vector units independent work while each group waits on
+ * its chains of dependent operations (Philox's ten rounds, the division and the square root):
+ * 1.3x faster than one at a time with AVX-512, 1.07x with AVX2, and a third or fourth group adds
+ * nothing. The scalar rounds of other builds run 1.08x slower so, and take one at a time. */
+#if defined(__AVX512F__) || defined(__AVX2__)
+#define PHILOX_AT_ONCE 2
+#else
+#define PHILOX_AT_ONCE 1
+#endif
+
+/* The values of groups g .. g + count - 1 (count at most PHILOX_AT_ONCE), in stream order. */
+static inline __attribute__((always_inline)) void philox_normal_groups(uint64_t g, int count, uint64_t counter,
+                                                                      uint32_t k0, uint32_t k1, float *out) {
+    philox_u32x16 words[PHILOX_AT_ONCE][4];
+    philox_f32x16 z[PHILOX_AT_ONCE][4];
+    for (int i = 0; i < count; i++) philox_group_words(g + (uint64_t)i, counter, k0, k1, words[i]);
+    for (int i = 0; i < count; i++) {
+        philox_box_muller(words[i][0], words[i][1], &z[i][0], &z[i][1]);
+        philox_box_muller(words[i][2], words[i][3], &z[i][2], &z[i][3]);
+    }
+    memcpy(out, z, (size_t)count * sizeof z[0]);
 }
 
 /* Values first .. first + n - 1 of the stream into out (float32, unscaled). */
@@ -186,11 +204,14 @@ static inline void philox_normal_range(float *out, long n, uint64_t first, uint6
     while (done < n) {
         uint64_t e = first + (uint64_t)done, g = e / PHILOX_GROUP;
         long skip = (long)(e - g * PHILOX_GROUP), take = PHILOX_GROUP - skip;
-        if (take > n - done) take = n - done;
-        if (skip == 0 && take == PHILOX_GROUP) {
-            philox_normal_group(g, counter, k0, k1, out + done);
+        if (skip == 0 && n - done >= PHILOX_AT_ONCE * PHILOX_GROUP) {
+            philox_normal_groups(g, PHILOX_AT_ONCE, counter, k0, k1, out + done);
+            take = PHILOX_AT_ONCE * PHILOX_GROUP;
+        } else if (skip == 0 && n - done >= PHILOX_GROUP) {
+            philox_normal_groups(g, 1, counter, k0, k1, out + done);
         } else {
-            philox_normal_group(g, counter, k0, k1, group);
+            if (take > n - done) take = n - done;
+            philox_normal_groups(g, 1, counter, k0, k1, group);
             memcpy(out + done, group + skip, (size_t)take * sizeof(float));
         }
         done += take;
