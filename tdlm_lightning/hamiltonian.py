@@ -122,9 +122,9 @@ class ForceBuffers:
 
     @property
     def upper_layers_path(self) -> str:
-        """How layers 2..L run: "compiled per replica" (`upper_layers`, roundings of its own) or
-        "batched torch kernels"."""
-        return "batched torch kernels" if self.upper is None else "compiled per replica"
+        """How layer 1's tanh and what follows it, and layers 2..L, run: "compiled per replica, from
+        layer 1's tanh" (`upper_layers`, roundings of its own) or "batched torch kernels"."""
+        return "batched torch kernels" if self.upper is None else "compiled per replica, from layer 1's tanh"
 
     def _upper_scratch(self, S: Tensor, labels: Tensor) -> Tensor:
         """Bytes for `upper_layers` on as many threads as kernels have now (at most one per replica;
@@ -208,10 +208,11 @@ def analytic_forces(
     n_mid = J_mid.shape[0]
     grad_S, _, grad_J_mid, grad_J_out = out.grads
     # The residuals r_1..r_{L-1} are built in place in grad_S, which they become after scaling.
-    th_in = torch.tanh_(out.first_layer_fields(J_in, images)).view(M, R, N)
-    torch.sub(S[0], th_in.transpose(0, 1), out=grad_S[0])
+    fields = out.first_layer_fields(J_in, images)
     if out.upper is not None:
-        return _forces_with_upper_kernel(state, images, labels, need_forces, out, th_in)
+        return _forces_with_upper_kernel(state, images, labels, need_forces, out, fields)
+    th_in = torch.tanh_(fields).view(M, R, N)
+    torch.sub(S[0], th_in.transpose(0, 1), out=grad_S[0])
     x_mid = S[:-1].reshape(n_mid * R, M, N)
     j_mid = J_mid.reshape(n_mid * R, N, N)
     th_mid = torch.tanh_(torch.bmm(x_mid, j_mid.transpose(1, 2), out=out.th_mid))
@@ -245,17 +246,14 @@ def analytic_forces(
 
 
 def _forces_with_upper_kernel(state: TdlmState, images: Tensor, labels: Tensor, need_forces: bool,
-                              out: ForceBuffers, th_in: Tensor) -> tuple[Tensor, TdlmState | None]:
-    """The rest of `analytic_forces` once r_1 is in grad_S[0]: layer 1 by torch kernels, then the
-    layers above it by the compiled `upper_layers` (which adds layer 2's down-terms to dE/dS_1)."""
-    n_hidden, R, M, N = state.S.shape
-    grad_S = out.grads.S
-    torch.linalg.vector_norm(grad_S[0].view(R, M * N), dim=1, out=out.norms[0])
+                              out: ForceBuffers, fields: Tensor) -> tuple[Tensor, TdlmState | None]:
+    """The rest of `analytic_forces` once layer 1's fields are in `fields` ([M, R*N]): layer 1's
+    tanh, residual, energy and elementwise tail by the compiled `upper_layers` kernel, its weight
+    gradient, then layers 2..L by the same kernel (which adds layer 2's down-terms to dE/dS_1)."""
+    out.upper.first_layer(state.S, fields, out.grads.S, out.norms, need_forces)
     if need_forces:
-        inverse = torch.reciprocal(out.norms[0], out=out.inverse[0]).nan_to_num_(posinf=0.0)
-        scale_and_derive_(grad_S[0], th_in.transpose(0, 1), inverse, out.minus_one)
-        out.first_layer_weight_gradient(th_in.view(M, R * N), images)
-    out.upper(state, labels, out.grads, out.norms, out.upper_scratch, need_forces)  # th_in is spent
+        out.first_layer_weight_gradient(fields, images)
+    out.upper(state, labels, out.grads, out.norms, out.upper_scratch, need_forces)  # the fields are spent
     return out.norms.T.clone(), out.grads if need_forces else None
 
 

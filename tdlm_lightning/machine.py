@@ -361,7 +361,8 @@ class ThermalMachine(L.LightningModule):
         return bool(getattr(optimizer, "uses_fused_step", False)) and self._compiled_forces()
 
     def upper_layers_path(self) -> str:
-        """How this machine computes layers 2..L (`ForceBuffers.upper_layers_path`): the other such choice."""
+        """How this machine computes the rest of the forces, layer 1 from its tanh on and layers 2..L
+        (`ForceBuffers.upper_layers_path`): the other such choice."""
         return self._force_workspace(self.state).upper_layers_path
 
     def force_paths(self) -> dict[str, str]:
@@ -383,10 +384,10 @@ class ThermalMachine(L.LightningModule):
         if meta["n_replicas"] != self.n_replicas:
             # Grow to the checkpoint's replica layout before its tensors are copied in.
             self.spawn_replicas(meta["n_replicas"])
-        for (key, path), what in zip(self.force_paths().items(), ("the first layer's products", "layers 2..L")):
+        for (key, path), what in zip(self.force_paths().items(), ("the first layer's products", "the rest of the forces")):
             saved_path = meta.get(key)
             if saved_path is not None and saved_path != path:
                 warnings.warn(f"the checkpoint was integrated with {saved_path} for {what} and this run uses {path} "
-                              "(compiled kernels unavailable or TDLM_NATIVE set differently): it continues the same "
+                              "(compiled kernels unavailable, TDLM_NATIVE set differently or another version of this code): it continues the same "
                               "dynamics with other float round-off, not bit for bit", UserWarning, stacklevel=2)
         self.invalidate_forces()

@@ -1,5 +1,6 @@
-/* The energies and forces of layers 2..L of every replica, replica by replica, in one pass per layer
- * (see upper_layers.py for why and hamiltonian.analytic_forces for the formulas).
+/* The energies and forces of layers 2..L of every replica, replica by replica, in one pass per layer,
+ * and the elementwise part of layer 1 from its fields (see upper_layers.py for why and
+ * hamiltonian.analytic_forces for the formulas).
  *
  * Per replica and layer (input x [M, n_in], target y [M, n_out], weights J [n_out, n_in]):
  *   pass 1: h = x J^T row by row, th = tanh(h), r = y - th, E = ||r||;
@@ -11,8 +12,10 @@
  *
  * Roundings (fixed by the source, the same on every build: -ffp-contract=off, no reassociation):
  * each product sum is a chain of fma in index order (over the input unit for h, over the output
- * unit for d J, over mu for dE/dJ); sum r^2 is taken in double in V lanes (element i in lane
- * i mod V), the lanes added pairwise; tanh is tanh_poly.h's.
+ * unit for d J, over mu for dE/dJ); sum r^2 is taken in double in V lanes (element i of a
+ * replica's compact layer in lane i mod V), the lanes added pairwise; tanh is tanh_poly.h's.
+ * Layer 1 gets the same operations on its fields, which the first layer's products leave for all
+ * replicas at once ([M, R, N]).
  * Replicas are independent: threads take them one by one, and the result does not depend on
  * how many threads run or which takes which.
  */
@@ -67,7 +70,11 @@ typedef struct {
     void *grad_S, *grad_J_mid, *grad_J_out, *norms;
     long n_hidden, R, M, N, NL;
     int need_forces;
+    void *fields;    /* layer 1's fields, [M, R, N] with rows field_row apart (tdlm_first_layer only) */
+    long field_row;
 } upper_problem;
+
+#define TANH_ROWS 64 /* rows of layer 1's fields a thread takes at a time for their tanh */
 
 #define T float
 #define VT vfloat
@@ -102,39 +109,58 @@ long tdlm_upper_scratch(int is_double, long M, long N, long NL) {
     return (vectors * 64 + (M * wide + lanes + M * N + lanes + M * NL) * size + 63) / 64 * 64;
 }
 
+enum { UPPER_LAYERS, FIRST_LAYER, FIRST_LAYER_TANH }; /* what a job's items are */
+
 typedef struct {
     const upper_problem *q;
-    int is_double;
-    long *next; /* the next replica to take, shared by the threads */
+    int is_double, kind;
+    long items; /* replicas, or for FIRST_LAYER_TANH runs of TANH_ROWS rows */
+    long *next; /* the next item to take, shared by the threads */
     char *scratch;
 } upper_job;
 
-/* Replicas taken one at a time from the shared counter until none is left: a thread that is
+/* Items taken one at a time from the shared counter until none is left: a thread that is
  * descheduled (the other core busy with the noise worker) leaves its share to the others. */
 static void *run_job(void *arg) {
     const upper_job *j = (const upper_job *)arg;
-    for (long a; (a = __atomic_fetch_add(j->next, 1, __ATOMIC_RELAXED)) < j->q->R;) {
-        if (j->is_double)
-            replica_double(j->q, a, j->scratch);
-        else
-            replica_float(j->q, a, j->scratch);
+    for (long a; (a = __atomic_fetch_add(j->next, 1, __ATOMIC_RELAXED)) < j->items;) {
+        switch (j->kind * 2 + j->is_double) {
+        case 2 * UPPER_LAYERS: replica_float(j->q, a, j->scratch); break;
+        case 2 * UPPER_LAYERS + 1: replica_double(j->q, a, j->scratch); break;
+        case 2 * FIRST_LAYER: first_layer_float(j->q, a); break;
+        case 2 * FIRST_LAYER + 1: first_layer_double(j->q, a); break;
+        case 2 * FIRST_LAYER_TANH: first_layer_tanh_float(j->q, a); break;
+        default: first_layer_tanh_double(j->q, a);
+        }
     }
     return 0;
 }
 
-/* The entry point. norms is [n_hidden + 1, R], rows 1.. written; grad_S[0] holds layer 1's own
- * term on entry (when need_forces); scratch holds n_threads * tdlm_upper_scratch(...) bytes,
- * 64-byte aligned; on up to n_threads threads (threads.h), one scratch part each. */
-void tdlm_upper_layers(int is_double, const upper_problem *q, void *scratch, int n_threads) {
+/* A job's items on up to n_threads threads (threads.h), with scratch parts `stride` bytes apart. */
+static void run_items(int is_double, int kind, long items, const upper_problem *q, char *scratch, long stride,
+                      int n_threads) {
     if (n_threads < 1) n_threads = 1;
     if (n_threads > MAX_THREADS) n_threads = MAX_THREADS;
-    if (n_threads > q->R) n_threads = (int)q->R;
-    const long stride = tdlm_upper_scratch(is_double, q->M, q->N, q->NL);
+    if (n_threads > items) n_threads = (int)items;
     long next = 0;
     upper_job jobs[MAX_THREADS];
     for (int t = 0; t < n_threads; t++)
-        jobs[t] = (upper_job){q, is_double, &next, (char *)scratch + t * stride};
+        jobs[t] = (upper_job){q, is_double, kind, items, &next, scratch ? scratch + t * stride : 0};
     run_on_threads(run_job, jobs, sizeof jobs[0], n_threads);
+}
+
+/* Layer 1 of every replica (`first_layer_tanh`, then `first_layer`): norms row 0 written, and with
+ * need_forces dE/dS_1's own term in grad_S[0] and d_1 over the fields. */
+void tdlm_first_layer(int is_double, const upper_problem *q, int n_threads) {
+    run_items(is_double, FIRST_LAYER_TANH, (q->M + TANH_ROWS - 1) / TANH_ROWS, q, 0, 0, n_threads);
+    run_items(is_double, FIRST_LAYER, q->R, q, 0, 0, n_threads);
+}
+
+/* Layers 2..L. norms is [n_hidden + 1, R], rows 1.. written; grad_S[0] holds layer 1's own term on
+ * entry (when need_forces); scratch holds n_threads * tdlm_upper_scratch(...) bytes, 64-byte
+ * aligned, one part per thread. */
+void tdlm_upper_layers(int is_double, const upper_problem *q, void *scratch, int n_threads) {
+    run_items(is_double, UPPER_LAYERS, q->R, q, scratch, tdlm_upper_scratch(is_double, q->M, q->N, q->NL), n_threads);
 }
 
 /* out = tanh(x) over n values as the layers compute it (vectors of 64 bytes, then lane by lane), for

@@ -40,8 +40,52 @@ static inline __attribute__((always_inline)) void NAME(field_all_rows)(const T *
     if (mu < M) NAME(field_rows)(x, Jt, out, mu, (int)(M - mu), n_in, n_out, nc);
 }
 
-/* One layer, pass 1: th = tanh(x J^T) (compact [M, n_out]), r = y - th, and the sum of r^2 (in
- * double, element i in lane i mod V, the lanes added pairwise) returned. */
+/* Pass 1's elementwise part over n compact values, th holding the fields: th = tanh(th), r = y - th,
+ * and r^2 in double added to acc, element i in lane i mod V (i counted from a multiple of V). */
+static inline void NAME(activate)(T *th, const T *y, T *r, long n, vdouble acc[2]) {
+    long i = 0;
+    for (; i + V <= n; i += V) {
+        const VT t = VTANH(NAME(load)(th + i));
+        const VT d = NAME(load)(y + i) - t;
+        NAME(store)(th + i, t);
+        NAME(store)(r + i, d);
+        NAME(add_squares)(r + i, acc);
+    }
+    for (int j = 0; i < n; i++, j++) {
+        const T t = TANH(th[i]);
+        const T d = y[i] - t;
+        th[i] = t;
+        r[i] = d;
+        acc[j / 8][j % 8] += (double)d * (double)d;
+    }
+}
+
+/* The lanes of `activate`'s sums added pairwise (lanes j and j + w). */
+static inline double NAME(lanes_sum)(vdouble acc[2]) {
+    if (V == 16) acc[0] += acc[1];
+    for (int w = 4; w > 0; w /= 2)
+        for (int j = 0; j < w; j++) acc[0][j] += acc[0][j + w];
+    return acc[0][0];
+}
+
+/* Pass 2's elementwise part over n compact values, with 1/E in inv: g = r inv over r, and
+ * d = (th^2 - 1) g over th. */
+static inline void NAME(scale_and_derive)(T *r, T *th, long n, T inv) {
+    long i = 0;
+    for (; i + V <= n; i += V) {
+        const VT g = NAME(load)(r + i) * inv, t = NAME(load)(th + i);
+        NAME(store)(r + i, g);
+        NAME(store)(th + i, VFMA(t, t, NAME(splat)(-1)) * g);
+    }
+    for (; i < n; i++) {
+        const T g = r[i] * inv;
+        r[i] = g;
+        th[i] = FMA(th[i], th[i], (T)-1) * g;
+    }
+}
+
+/* One layer, pass 1: th = tanh(x J^T) (compact [M, n_out]), r = y - th, and the sum of r^2
+ * (`activate`, `lanes_sum`) returned. */
 static double NAME(fields)(const T *x, const T *y, const T *J, T *th, T *r, long M, long n_in, long n_out,
                            VT *Jt /* [n_in, nc] */) {
     const long nc = (n_out + V - 1) / V;
@@ -61,27 +105,9 @@ static double NAME(fields)(const T *x, const T *y, const T *J, T *th, T *r, long
     default:
         NAME(field_all_rows)(x, Jt, th, M, n_in, n_out, nc);
     }
-    const long n = M * n_out;
     vdouble acc[2] = {{0}, {0}};
-    long i = 0;
-    for (; i + V <= n; i += V) {
-        const VT t = VTANH(NAME(load)(th + i));
-        const VT d = NAME(load)(y + i) - t;
-        NAME(store)(th + i, t);
-        NAME(store)(r + i, d);
-        NAME(add_squares)(r + i, acc);
-    }
-    for (int j = 0; i < n; i++, j++) {
-        const T t = TANH(th[i]);
-        const T d = y[i] - t;
-        th[i] = t;
-        r[i] = d;
-        acc[j / 8][j % 8] += (double)d * (double)d;
-    }
-    if (V == 16) acc[0] += acc[1];
-    for (int w = 4; w > 0; w /= 2) /* pairwise: lanes j and j + w */
-        for (int j = 0; j < w; j++) acc[0][j] += acc[0][j + w];
-    return acc[0][0];
+    NAME(activate)(th, y, r, M * n_out, acc);
+    return NAME(lanes_sum)(acc);
 }
 
 /* For rows mu..mu+rows-1 of d (compact, n_out each; chunks read past a row's end, into the next
@@ -125,18 +151,7 @@ static inline __attribute__((always_inline)) void NAME(derive_all_rows)(const T 
 static void NAME(derive)(const T *x, const T *J, T *th, T *r, T *gx, T *gJ, T *p, long M, long n_in, long n_out,
                          T inv, VT *Jp /* [n_out, nci] */, VT *G /* [n_in, nc] */) {
     const long nc = (n_out + V - 1) / V, nci = (n_in + V - 1) / V;
-    const long n = M * n_out;
-    long i = 0;
-    for (; i + V <= n; i += V) {
-        const VT g = NAME(load)(r + i) * inv, t = NAME(load)(th + i);
-        NAME(store)(r + i, g);
-        NAME(store)(th + i, VFMA(t, t, NAME(splat)(-1)) * g);
-    }
-    for (; i < n; i++) {
-        const T g = r[i] * inv;
-        r[i] = g;
-        th[i] = FMA(th[i], th[i], (T)-1) * g;
-    }
+    NAME(scale_and_derive)(r, th, M * n_out, inv);
     for (long i = 0; i < n_out; i++)
         for (long c = 0; c < nci; c++)
             for (int j = 0; j < V; j++) Jp[i * nci + c][j] = c * V + j < n_in ? J[i * n_in + c * V + j] : (T)0;
@@ -157,7 +172,8 @@ static void NAME(derive)(const T *x, const T *J, T *th, T *r, T *gx, T *gJ, T *p
     }
     for (long i = 0; i < n_out; i++)
         for (long k = 0; k < n_in; k++) gJ[i * n_in + k] = G[k * nc + i / V][i % V];
-    for (i = 0; i + V <= M * n_in; i += V) NAME(store)(gx + i, NAME(load)(gx + i) + NAME(load)(p + i));
+    long i = 0;
+    for (; i + V <= M * n_in; i += V) NAME(store)(gx + i, NAME(load)(gx + i) + NAME(load)(p + i));
     for (; i < M * n_in; i++) gx[i] += p[i];
 }
 
@@ -203,6 +219,81 @@ static void NAME(tanh_all)(const T *x, T *out, long n) {
     long i = 0;
     for (; i + V <= n; i += V) NAME(store)(out + i, VTANH(NAME(load)(x + i)));
     for (; i < n; i++) out[i] = TANH(x[i]);
+}
+
+/* Lanes [0, n) of a vector from p, n <= V, the others 0; and the same lanes stored to p. Under a mask
+ * where the CPU has masked moves, else lane by lane; either way nothing beyond them is touched. */
+static inline VT NAME(load_part)(const T *p, long n) {
+#if defined(__AVX512F__)
+    const unsigned keep = n >= V ? ~0u : (1u << n) - 1;
+    __m512i v = sizeof(T) == 4 ? _mm512_maskz_loadu_epi32((__mmask16)keep, p) : _mm512_maskz_loadu_epi64((__mmask8)keep, p);
+    VT out;
+    memcpy(&out, &v, sizeof out);
+    return out;
+#else
+    VT out = {0};
+    for (long j = 0; j < n && j < V; j++) out[j] = p[j];
+    return out;
+#endif
+}
+
+static inline void NAME(store_part)(T *p, VT v, long n) {
+#if defined(__AVX512F__)
+    const unsigned keep = n >= V ? ~0u : (1u << n) - 1;
+    __m512i w;
+    memcpy(&w, &v, sizeof w);
+    if (sizeof(T) == 4)
+        _mm512_mask_storeu_epi32(p, (__mmask16)keep, w);
+    else
+        _mm512_mask_storeu_epi64(p, (__mmask8)keep, w);
+#else
+    for (long j = 0; j < n && j < V; j++) p[j] = v[j];
+#endif
+}
+
+/* Layer 1, step 1: tanh over run c of TANH_ROWS rows of its fields (q->fields, R N values a row,
+ * rows q->field_row apart: the first layer's products for all replicas, [M, R, N]), in place. */
+static void NAME(first_layer_tanh)(const upper_problem *q, long c) {
+    const long mu1 = (c + 1) * TANH_ROWS < q->M ? (c + 1) * TANH_ROWS : q->M;
+    for (long mu = c * TANH_ROWS; mu < mu1; mu++) {
+        T *h = (T *)q->fields + mu * q->field_row;
+        NAME(tanh_all)(h, h, q->R * q->N);
+    }
+}
+
+/* Layer 1, step 2, for replica a, with tanh(h) in the fields (`first_layer_tanh`): r = S_1 - tanh(h)
+ * into dE/dS_1 and E_1 into norms; with need_forces then g = r / E_1 over r and
+ * d = (tanh(h)^2 - 1) g over the fields, which the first layer's weight gradient reads next. The
+ * sum of squares runs over the compact r as `fields` runs over a compact layer, and the rest is
+ * elementwise (row by row, V values at a time), so every number is as `fields` and `derive` would
+ * make it. Replicas side by side share the fields' cache lines, so each replica's pass over them
+ * starts at a row of its own: threads on neighbours then write apart. */
+static void NAME(first_layer)(const upper_problem *q, long a) {
+    const long M = q->M, N = q->N, row = q->field_row, start = a * M / q->R;
+    const T *S = (const T *)q->S + a * M * N;
+    T *h = (T *)q->fields + a * N, *gS = (T *)q->grad_S + a * M * N;
+    for (long mu = 0; mu < M; mu++)
+        for (long j = 0; j < N; j += V)
+            NAME(store_part)(gS + mu * N + j, NAME(load_part)(S + mu * N + j, N - j) -
+                             NAME(load_part)(h + mu * row + j, N - j), N - j);
+    vdouble acc[2] = {{0}, {0}};
+    long i = 0;
+    for (; i + V <= M * N; i += V) NAME(add_squares)(gS + i, acc);
+    for (int j = 0; i < M * N; i++, j++) acc[j / 8][j % 8] += (double)gS[i] * (double)gS[i];
+    const T E = (T)sqrt(NAME(lanes_sum)(acc));
+    ((T *)q->norms)[a] = E;
+    if (!q->need_forces)
+        return;
+    const T inv = NAME(inverse)(E);
+    for (i = 0; i + V <= M * N; i += V) NAME(store)(gS + i, NAME(load)(gS + i) * inv);
+    for (; i < M * N; i++) gS[i] = gS[i] * inv;
+    const VT minus_one = NAME(splat)(-1);
+    for (long k = 0, mu = start; k < M; k++, mu = mu + 1 < M ? mu + 1 : 0) {
+        for (long j = 0; j < N; j += V) {
+            const VT g = NAME(load_part)(gS + mu * N + j, N - j), t = NAME(load_part)(h + mu * row + j, N - j);
+            NAME(store_part)(h + mu * row + j, VFMA(t, t, minus_one) * g, N - j);
+        }
+    }
 }
 
 /* The parameters go, so that the next type can define them anew. */

@@ -51,13 +51,25 @@ def run_kernel(kernel, state, labels, threads: int = 1, need_forces: bool = True
     grads = (torch.zeros_like(S), None, torch.full_like(J_mid, torch.nan), torch.full_like(J_out, torch.nan))
     norms = torch.full((n_hidden + 1, R), torch.nan, dtype=S.dtype)
     scratch = torch.empty(threads * kernel.scratch_bytes(S.dtype, M, N, labels.shape[1]), dtype=torch.uint8)
-    previous = torch.get_num_threads()
-    torch.set_num_threads(threads)
-    try:
-        kernel(state, labels, grads, norms, scratch, need_forces)
-    finally:
-        torch.set_num_threads(previous)
+    upper_layers.on_threads(threads, lambda: kernel(state, labels, grads, norms, scratch, need_forces))
     return norms[1:], grads[0], grads[2], grads[3]
+
+
+def first_layer_problem(R: int, M: int, N: int, dtype: torch.dtype, room: int = 0, seed: int = 0):
+    """Layer 1's spins S [1, R, M, N] in (-1, 1) and a buffer whose rows hold its fields [M, R*N] in
+    (-2, 2) and then `room` more numbers (as the marked-pixel buffers leave room)."""
+    g = torch.Generator().manual_seed(seed)
+    S = torch.rand(1, R, M, N, generator=g, dtype=dtype) * 2 - 1
+    return S, torch.rand(M, R * N + room, generator=g, dtype=dtype) * 4 - 2
+
+
+def run_first_layer(kernel, S, rows, threads: int = 1, need_forces: bool = True):
+    """E_1 [R], dE_1/dS_1 [R, M, N] and what the kernel leaves in the fields, of a copy of `rows`."""
+    fields = rows.clone()[:, :S.shape[1] * S.shape[3]]
+    grad_S = torch.full_like(S, torch.nan)
+    norms = torch.full((2, S.shape[1]), torch.nan, dtype=S.dtype)
+    upper_layers.on_threads(threads, lambda: kernel.first_layer(S, fields, grad_S, norms, need_forces))
+    return norms[0], grad_S[0], fields
 
 
 @needs_kernel
@@ -135,8 +147,12 @@ def test_a_satisfied_layer_exerts_no_force_and_gives_no_nan():
 def test_any_thread_count_gives_the_same_bits(dtype):
     state, labels = upper_problem(3, 5, 101, 10, 2, dtype, seed=3)
     one = run_kernel(KERNEL, state, labels, threads=1)
+    S, rows = first_layer_problem(5, 301, 10, dtype, room=4, seed=3)
+    first = run_first_layer(KERNEL, S, rows, threads=1)
     for threads in (2, 3, 8):
         for a, b in zip(one, run_kernel(KERNEL, state, labels, threads=threads)):
+            assert torch.equal(a, b)
+        for a, b in zip(first, run_first_layer(KERNEL, S, rows, threads=threads)):
             assert torch.equal(a, b)
 
 
@@ -147,6 +163,46 @@ def test_energies_alone_are_those_of_the_forces_call():
     alone = run_kernel(KERNEL, state, labels, need_forces=False)
     assert torch.equal(alone[0], with_forces)
     assert alone[2].isnan().all()  # no forces written
+
+
+@needs_kernel
+@pytest.mark.parametrize("R, M, N, room", [
+    (2, 9, 1, 0),      # one unit
+    (3, 37, 5, 7),     # rows with room after them
+    (2, 130, 10, 0),   # the benchmark's width; more rows than one run of the tanh
+    (2, 23, 16, 0),    # exactly one vector of floats
+    (2, 19, 17, 3),    # one more
+    (1, 8, 40, 0),     # the paper's widest
+    (2, 5, 64, 0),     # the widest taken
+])
+def test_first_layer_agrees_with_autograd_to_round_off(R, M, N, room):
+    S, rows = first_layer_problem(R, M, N, torch.float64, room, seed=N)
+    want = upper_layers.reference_first_layer(S, rows[:, :R * N])
+    for a, b in zip(run_first_layer(KERNEL, S, rows, threads=2), want):
+        torch.testing.assert_close(a, b, rtol=1e-13, atol=1e-13 * largest(b))
+    got32 = run_first_layer(KERNEL, S.float(), rows.float())
+    for a, b in zip(got32, want):  # float32: its round-off (eps 6e-8) over sums of M N squares
+        torch.testing.assert_close(a.double(), b, rtol=1e-5, atol=1e-5 * largest(b))
+    assert torch.equal(run_first_layer(KERNEL, S, rows, need_forces=False)[0], run_first_layer(KERNEL, S, rows)[0])
+
+
+@needs_kernel
+def test_a_satisfied_first_layer_exerts_no_force_and_gives_no_nan():
+    S, rows = first_layer_problem(3, 21, 6, torch.float64)
+    rows[:, 6:12], S[0, 1] = 0, 0  # replica 1: S_1 = tanh(0) exactly, E_1 = 0
+    E, gS, d = run_first_layer(KERNEL, S, rows)
+    assert E[1] == 0 and (E[[0, 2]] > 0).all()
+    assert not gS.isnan().any() and not d.isnan().any()
+    assert gS[1].abs().max() == 0 and d[:, 6:12].abs().max() == 0
+
+
+@needs_kernel
+def test_first_layer_takes_only_fields_of_its_shape():
+    S, rows = first_layer_problem(2, 7, 3, torch.float32)
+    with pytest.raises(ValueError, match=r"layer 1's fields must be \[7, 6\]"):
+        KERNEL.first_layer(S, rows[:, :5], torch.empty_like(S), torch.empty(2, 2), True)
+    with pytest.raises(ValueError, match="unit column stride"):
+        KERNEL.first_layer(S, torch.empty(6, 7).T, torch.empty_like(S), torch.empty(2, 2), True)
 
 
 @needs_kernel
@@ -161,6 +217,9 @@ def test_builds_for_other_instruction_sets_give_the_same_bits(flags, tmp_path):
     for dtype in (torch.float32, torch.float64):
         state, labels = upper_problem(2, 2, 29, 10, 2, dtype, seed=7)
         for a, b in zip(run_kernel(KERNEL, state, labels), run_kernel(other, state, labels)):
+            assert torch.equal(a, b)
+        S, rows = first_layer_problem(3, 70, 10, dtype, room=2, seed=7)
+        for a, b in zip(run_first_layer(KERNEL, S, rows), run_first_layer(other, S, rows)):
             assert torch.equal(a, b)
         x = torch.linspace(-10, 10, 1001, dtype=dtype)
         assert torch.equal(other.tanh(x), KERNEL.tanh(x))
@@ -179,7 +238,20 @@ def test_the_probe_catches_a_kernel_that_drops_a_term():
             KERNEL(state, labels, grads, norms, scratch, need_forces)
             grads[0][:-1] = kept[:-1]
 
+        def first_layer(self, S, fields, grad_S, norms, need_forces):
+            KERNEL.first_layer(S, fields, grad_S, norms, need_forces)
+
     assert "dE/dS" in upper_layers.upper_kernel_mismatch(NoDownTerms())
+
+    class NoTanhSlope(NoDownTerms):  # d_1 = -g_1, as if tanh'(h) were 1
+        def __call__(self, *args, **options):
+            KERNEL(*args, **options)
+
+        def first_layer(self, S, fields, grad_S, norms, need_forces):
+            KERNEL.first_layer(S, fields, grad_S, norms, need_forces)
+            fields.copy_(-grad_S[0].transpose(0, 1).reshape(fields.shape))
+
+    assert "d_1" in upper_layers.upper_kernel_mismatch(NoTanhSlope())
 
 
 @needs_kernel
@@ -220,8 +292,8 @@ def test_a_run_records_its_upper_layers_path_and_a_resume_on_another_path_warns(
     from tdlm_lightning.run import build_run, execute
 
     execute(build_run(tiny_config("t_max=0.5", "checkpoint.every_steps=0"), tmp_path / "run"))
-    assert json.loads((tmp_path / "run" / "run.json").read_text())["upper_layers_path"] == "compiled per replica"
+    assert json.loads((tmp_path / "run" / "run.json").read_text())["upper_layers_path"] == "compiled per replica, from layer 1's tanh"
     monkeypatch.setattr(hamiltonian, "verified_upper_kernel", lambda: None)  # as without a compiler
-    with pytest.warns(UserWarning, match="compiled per replica for layers 2..L and this run uses batched torch"):
+    with pytest.warns(UserWarning, match="compiled per replica, from layer 1's tanh for the rest of the forces and this run uses batched torch"):
         execute(build_run(tiny_config("t_max=0.75", "checkpoint.every_steps=0", "ckpt_path=last"), tmp_path / "run"))
     assert json.loads((tmp_path / "run" / "run.json").read_text())["upper_layers_path"] == "batched torch kernels"
