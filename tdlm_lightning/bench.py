@@ -423,6 +423,12 @@ def main(argv: list[str] | None = None) -> dict[str, float]:
     if "a" not in skip:
         results["a"] = bench_naive(make_machine(args), args.naive_steps)
     if "c" not in skip:
+        # (b) again as (c) runs: one block of as many steps, just before it. Against (b)'s best of
+        # three short blocks, one long run on a shared machine reads 5-25% slower by chance.
+        results["b_run"], results["b_run_cpu"] = _timed(lambda: machine.integrate(args.train_steps, optimizer),
+                                                        machine.S.device, repeats=1)
+        results["b_run"], results["b_run_cpu"] = results["b_run"] / args.train_steps, \
+            results["b_run_cpu"] / args.train_steps
         results["c"], results["c_cpu"], outside, chunks = bench_train_path(args, args.train_steps)
     labels = {"a": "(a) naive autograd loop", "b": "(b) integrator, no Lightning", "c": "(c) train.py path"}
     for key in "abc":
@@ -434,8 +440,9 @@ def main(argv: list[str] | None = None) -> dict[str, float]:
         print(f"(b)/(a) = {results['a'] / b:.1f}x")
     if "c" in results:
         per_chunk = outside * results["c"] * args.train_steps / chunks
-        print(f"(c)/(b) = {b / results['c']:.3f} over {args.train_steps} steps ({b_cpu / results['c_cpu']:.3f} in "
-              f"main-thread CPU time); of (c)'s time {outside:.1%} is outside integrate (Lightning and the "
+        print(f"(c)/(b) = {results['b_run'] / results['c']:.3f} over {args.train_steps} steps, each as one run "
+              f"({results['b_run_cpu'] / results['c_cpu']:.3f} in main-thread CPU time; against (b)'s best of three "
+              f"{b / results['c']:.3f}); of (c)'s time {outside:.1%} is outside integrate (Lightning and the "
               f"observers: {per_chunk * 1e3:.1f} ms per measurement, {chunks} of them)")
     flops, repeats = force_product_flops(machine), max(args.steps // 4, 5)
     results["gflops"], results["matmul_gflops"] = flops / b / 1e9, flops / bench_products(machine, repeats) / 1e9
