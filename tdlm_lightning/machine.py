@@ -384,10 +384,12 @@ class ThermalMachine(L.LightningModule):
         if meta["n_replicas"] != self.n_replicas:
             # Grow to the checkpoint's replica layout before its tensors are copied in.
             self.spawn_replicas(meta["n_replicas"])
-        for (key, path), what in zip(self.force_paths().items(), ("the first layer's products", "the rest of the forces")):
+        parts = ("the first layer's products", "the rest of the forces")
+        for (key, path), what in zip(self.force_paths().items(), parts):
             saved_path = meta.get(key)
             if saved_path is not None and saved_path != path:
                 warnings.warn(f"the checkpoint was integrated with {saved_path} for {what} and this run uses {path} "
-                              "(compiled kernels unavailable, TDLM_NATIVE set differently or another version of this code): it continues the same "
-                              "dynamics with other float round-off, not bit for bit", UserWarning, stacklevel=2)
+                              "(compiled kernels unavailable, TDLM_NATIVE set differently or another version of "
+                              "this code): it continues the same dynamics with other float round-off, not bit for "
+                              "bit", UserWarning, stacklevel=2)
         self.invalidate_forces()
