@@ -425,10 +425,8 @@ def main(argv: list[str] | None = None) -> dict[str, float]:
     if "c" not in skip:
         # (b) again as (c) runs: one block of as many steps, just before it. Against (b)'s best of
         # three short blocks, one long run on a shared machine reads 5-25% slower by chance.
-        results["b_run"], results["b_run_cpu"] = _timed(lambda: machine.integrate(args.train_steps, optimizer),
-                                                        machine.S.device, repeats=1)
-        results["b_run"], results["b_run_cpu"] = results["b_run"] / args.train_steps, \
-            results["b_run_cpu"] / args.train_steps
+        seconds, cpu = _timed(lambda: machine.integrate(args.train_steps, optimizer), machine.S.device, repeats=1)
+        results["b_run"], results["b_run_cpu"] = seconds / args.train_steps, cpu / args.train_steps
         results["c"], results["c_cpu"], outside, chunks = bench_train_path(args, args.train_steps)
     labels = {"a": "(a) naive autograd loop", "b": "(b) integrator, no Lightning", "c": "(c) train.py path"}
     for key in "abc":

@@ -34,7 +34,8 @@ ALIGNMENT = 64
 MIN_PER_THREAD = 1 << 18
 """Hidden-spin numbers per extra thread below which a call stays on one thread: a thread's start
 and join (~50 us here) cost more than it saves below that (the default run's 36k stays on one, and
-so does layer 1 at the issue's config, 160k: 0.39 ms on two threads against 0.22 ms on one)."""
+so does layer 1 at the issue's config, 160k: 0.57 ms on two threads against 0.27 ms on one, timed
+alone)."""
 
 
 class UpperProblem(ctypes.Structure):
@@ -83,10 +84,10 @@ class UpperLayers:
                 and S.shape[-1] <= MAX_WIDTH and S.shape[0] >= 1)
 
     @staticmethod
-    def _threads(work: int, R: int, room: int | None = None) -> int:
-        """Threads for a call: `native.kernel_threads()`, at most one per replica, per part of scratch
-        and per MIN_PER_THREAD numbers of work."""
-        return max(1, min(native.kernel_threads(), R, work // MIN_PER_THREAD, *([] if room is None else [room])))
+    def _threads(work: int, R: int) -> int:
+        """Threads for a call: `native.kernel_threads()`, at most one per replica and per
+        MIN_PER_THREAD numbers of work."""
+        return max(1, min(native.kernel_threads(), R, work // MIN_PER_THREAD))
 
     def first_layer(self, S: Tensor, fields: Tensor, grad_S: Tensor, norms: Tensor, need_forces: bool) -> None:
         """Layer 1 from its fields h = S_0 J_1^T ([M, R*N], rows with unit stride): norms[0] = E_1 and,
@@ -114,7 +115,7 @@ class UpperLayers:
         if room < 1 or scratch.data_ptr() % ALIGNMENT:
             raise ValueError(f"the upper-layer scratch ({scratch.numel() * scratch.element_size()} bytes at "
                              f"{scratch.data_ptr():#x}) needs {per_thread} bytes, 64-byte aligned")
-        threads = self._threads(S.numel(), R, room)
+        threads = min(self._threads(S.numel(), R), room)
         problem = UpperProblem(S.data_ptr(), J_mid.data_ptr(), J_out.data_ptr(), labels.data_ptr(),
                                grads[0].data_ptr(), grads[2].data_ptr(), grads[3].data_ptr(), norms.data_ptr(),
                                n_hidden, R, M, N, labels.shape[1], int(need_forces))

@@ -40,27 +40,8 @@ static inline __attribute__((always_inline)) void NAME(field_all_rows)(const T *
     if (mu < M) NAME(field_rows)(x, Jt, out, mu, (int)(M - mu), n_in, n_out, nc);
 }
 
-/* Pass 1's elementwise part over n compact values, th holding the fields: th = tanh(th), r = y - th,
- * and r^2 in double added to acc, element i in lane i mod V (i counted from a multiple of V). */
-static inline void NAME(activate)(T *th, const T *y, T *r, long n, vdouble acc[2]) {
-    long i = 0;
-    for (; i + V <= n; i += V) {
-        const VT t = VTANH(NAME(load)(th + i));
-        const VT d = NAME(load)(y + i) - t;
-        NAME(store)(th + i, t);
-        NAME(store)(r + i, d);
-        NAME(add_squares)(r + i, acc);
-    }
-    for (int j = 0; i < n; i++, j++) {
-        const T t = TANH(th[i]);
-        const T d = y[i] - t;
-        th[i] = t;
-        r[i] = d;
-        acc[j / 8][j % 8] += (double)d * (double)d;
-    }
-}
-
-/* The lanes of `activate`'s sums added pairwise (lanes j and j + w). */
+/* The lanes of a sum of squares in V lanes (element i in lane i mod V) added pairwise: lanes j
+ * and j + w. */
 static inline double NAME(lanes_sum)(vdouble acc[2]) {
     if (V == 16) acc[0] += acc[1];
     for (int w = 4; w > 0; w /= 2)
@@ -68,24 +49,8 @@ static inline double NAME(lanes_sum)(vdouble acc[2]) {
     return acc[0][0];
 }
 
-/* Pass 2's elementwise part over n compact values, with 1/E in inv: g = r inv over r, and
- * d = (th^2 - 1) g over th. */
-static inline void NAME(scale_and_derive)(T *r, T *th, long n, T inv) {
-    long i = 0;
-    for (; i + V <= n; i += V) {
-        const VT g = NAME(load)(r + i) * inv, t = NAME(load)(th + i);
-        NAME(store)(r + i, g);
-        NAME(store)(th + i, VFMA(t, t, NAME(splat)(-1)) * g);
-    }
-    for (; i < n; i++) {
-        const T g = r[i] * inv;
-        r[i] = g;
-        th[i] = FMA(th[i], th[i], (T)-1) * g;
-    }
-}
-
-/* One layer, pass 1: th = tanh(x J^T) (compact [M, n_out]), r = y - th, and the sum of r^2
- * (`activate`, `lanes_sum`) returned. */
+/* One layer, pass 1: th = tanh(x J^T) (compact [M, n_out]), r = y - th, and the sum of r^2 (in
+ * double, element i in lane i mod V, `lanes_sum`) returned. */
 static double NAME(fields)(const T *x, const T *y, const T *J, T *th, T *r, long M, long n_in, long n_out,
                            VT *Jt /* [n_in, nc] */) {
     const long nc = (n_out + V - 1) / V;
@@ -105,8 +70,23 @@ static double NAME(fields)(const T *x, const T *y, const T *J, T *th, T *r, long
     default:
         NAME(field_all_rows)(x, Jt, th, M, n_in, n_out, nc);
     }
+    const long n = M * n_out;
     vdouble acc[2] = {{0}, {0}};
-    NAME(activate)(th, y, r, M * n_out, acc);
+    long i = 0;
+    for (; i + V <= n; i += V) {
+        const VT t = VTANH(NAME(load)(th + i));
+        const VT d = NAME(load)(y + i) - t;
+        NAME(store)(th + i, t);
+        NAME(store)(r + i, d);
+        NAME(add_squares)(r + i, acc);
+    }
+    for (int j = 0; i < n; i++, j++) {
+        const T t = TANH(th[i]);
+        const T d = y[i] - t;
+        th[i] = t;
+        r[i] = d;
+        acc[j / 8][j % 8] += (double)d * (double)d;
+    }
     return NAME(lanes_sum)(acc);
 }
 
@@ -151,7 +131,18 @@ static inline __attribute__((always_inline)) void NAME(derive_all_rows)(const T 
 static void NAME(derive)(const T *x, const T *J, T *th, T *r, T *gx, T *gJ, T *p, long M, long n_in, long n_out,
                          T inv, VT *Jp /* [n_out, nci] */, VT *G /* [n_in, nc] */) {
     const long nc = (n_out + V - 1) / V, nci = (n_in + V - 1) / V;
-    NAME(scale_and_derive)(r, th, M * n_out, inv);
+    const long n = M * n_out;
+    long i = 0;
+    for (; i + V <= n; i += V) {
+        const VT g = NAME(load)(r + i) * inv, t = NAME(load)(th + i);
+        NAME(store)(r + i, g);
+        NAME(store)(th + i, VFMA(t, t, NAME(splat)(-1)) * g);
+    }
+    for (; i < n; i++) {
+        const T g = r[i] * inv;
+        r[i] = g;
+        th[i] = FMA(th[i], th[i], (T)-1) * g;
+    }
     for (long i = 0; i < n_out; i++)
         for (long c = 0; c < nci; c++)
             for (int j = 0; j < V; j++) Jp[i * nci + c][j] = c * V + j < n_in ? J[i * n_in + c * V + j] : (T)0;
@@ -172,8 +163,7 @@ static void NAME(derive)(const T *x, const T *J, T *th, T *r, T *gx, T *gJ, T *p
     }
     for (long i = 0; i < n_out; i++)
         for (long k = 0; k < n_in; k++) gJ[i * n_in + k] = G[k * nc + i / V][i % V];
-    long i = 0;
-    for (; i + V <= M * n_in; i += V) NAME(store)(gx + i, NAME(load)(gx + i) + NAME(load)(p + i));
+    for (i = 0; i + V <= M * n_in; i += V) NAME(store)(gx + i, NAME(load)(gx + i) + NAME(load)(p + i));
     for (; i < M * n_in; i++) gx[i] += p[i];
 }
 
@@ -285,6 +275,8 @@ static void NAME(first_layer)(const upper_problem *q, long a) {
     if (!q->need_forces)
         return;
     const T inv = NAME(inverse)(E);
+    /* g in a flat pass of its own: scaled row by row under masks, each row's load would wait on
+     * the previous row's masked store to the same vector's span (0.13 against 0.05 ms alone). */
     for (i = 0; i + V <= M * N; i += V) NAME(store)(gS + i, NAME(load)(gS + i) * inv);
     for (; i < M * N; i++) gS[i] = gS[i] * inv;
     const VT minus_one = NAME(splat)(-1);
