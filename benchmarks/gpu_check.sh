@@ -24,7 +24,6 @@ fi
   echo "== 2. steps/s at M=2000 N=10 L=10 for 1, 16, 160, 600 replicas and N=1000: eager and graphed, TF32"
   timeout 240 python3 benchmarks/gpu_scaling.py --steps 1000 --graph-steps 100 --tf32 --cuda-graph \
       --out "$OUT/gpu_scaling.json"
-  echo "== 3. the issue's benchmark on the GPU (float32 products): (a) naive, (b) and (c) with graphs"
-  timeout 120 python3 -m tdlm_lightning.bench --device cuda --cuda-graph-steps 100 --steps 300 \
-      --train-steps 3000 --naive-steps 5
+  echo "== 3. the benchmark on the GPU (float32 products): (a) naive, (b) and (c) with graphs"
+  timeout 120 python3 benchmarks/bench.py --device cuda --cuda-graph-steps 100 --steps 3000 --naive-steps 5
 } 2>&1 | tee "$OUT/gpu_check.log"

@@ -26,8 +26,8 @@ import time
 
 import torch
 
-from tdlm_lightning import bench
-from tdlm_lightning.cuda_graph import WARMUP_STEPS, GraphedSteps
+import bench
+from tdlm_lightning.lightning.cuda_graph import WARMUP_STEPS, GraphedSteps
 
 PAPER_STEPS = 50_000_000
 
@@ -61,7 +61,7 @@ def main() -> None:
         if min(values) < 1:
             parser.error(f"{flag} must be >= 1, got {' '.join(map(str, values))}")
     if not torch.cuda.is_available():
-        raise SystemExit("no CUDA device: this script is for a GPU (use python -m tdlm_lightning.bench on CPU)")
+        raise SystemExit("no CUDA device: this script is for a GPU (use python benchmarks/bench.py on CPU)")
     torch.backends.cuda.matmul.allow_tf32 = args.tf32
     print(f"{torch.cuda.get_device_name()}, torch {torch.__version__}, tf32={args.tf32}")
     rows = []

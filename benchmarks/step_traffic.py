@@ -3,7 +3,7 @@
     python benchmarks/step_traffic.py [--M 2000 --N 10 --L 10 --replicas 160] [--bandwidth 3.0e12]
 
 Runs one MD step of the capturable path (`LangevinOptimizer(capturable=True)`, the CUDA
-default: no fused CPU kernel, the branch-free fold) on CPU under a dispatch mode that counts,
+default: the torch backend, the branch-free fold) on CPU under a dispatch mode that counts,
 for every aten op, the bytes of its tensor arguments and results: a lower bound on the memory
 traffic the same kernels cause on a GPU (each tensor read or written once per kernel; caches
 ignored, which at the paper's shape, 121 MB of state for 160 replicas against an H100's 50 MB
@@ -18,14 +18,12 @@ from __future__ import annotations
 
 import argparse
 from collections import Counter
-from collections.abc import Iterator
-from contextlib import contextmanager
 
 import torch
 from torch.utils._python_dispatch import TorchDispatchMode
 from torch.utils._pytree import tree_leaves
 
-from tdlm_lightning import bench, force_tail, hamiltonian
+import bench
 
 PAPER_STEPS = 50_000_000
 
@@ -53,19 +51,6 @@ class TrafficCounter(TorchDispatchMode):
         return out
 
 
-@contextmanager
-def _cuda_kernels() -> Iterator[None]:
-    """The kernels CUDA runs: no compiled CPU force tail or marked-pixel gathers (the first layer's
-    GEMMs instead), the down-terms as one baddbmm_."""
-    saved = force_tail.verified_tail_kernel, hamiltonian.verified_marked_kernel, hamiltonian.PRODUCTS_MIN_LAYER
-    force_tail.verified_tail_kernel, hamiltonian.verified_marked_kernel = (lambda: None), (lambda: None)
-    hamiltonian.PRODUCTS_MIN_LAYER = 1 << 62
-    try:
-        yield
-    finally:
-        force_tail.verified_tail_kernel, hamiltonian.verified_marked_kernel, hamiltonian.PRODUCTS_MIN_LAYER = saved
-
-
 def main(argv: list[str] | None = None) -> tuple[int, int, int]:
     """Print the report; returns (kernels, bytes the update moves, bytes of state) per MD step."""
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
@@ -73,17 +58,17 @@ def main(argv: list[str] | None = None) -> tuple[int, int, int]:
         parser.add_argument(f"--{key}", type=int, default=default)
     parser.add_argument("--bandwidth", type=float, default=3.0e12, help="GPU memory bandwidth, bytes/s")
     args = parser.parse_args(argv)
-    shape = bench.parse_args(f"--M {args.M} --N {args.N} --L {args.L} --replicas {args.replicas} --device cpu".split())
+    shape = bench.parse_args(f"--M {args.M} --N {args.N} --L {args.L} --replicas {args.replicas} --device cpu "
+                             "--backend torch".split())  # the kernels a GPU runs
     forces, update = TrafficCounter(), TrafficCounter()
-    with _cuda_kernels():
-        machine = bench.make_machine(shape)
-        optimizer = machine.make_optimizer(capturable=True)
-        machine.integrate(2, optimizer)
-        machine.invalidate_forces()
-        with forces:
-            machine.forces()
-        with update:
-            optimizer.step()
+    machine = bench.make_machine(shape)
+    optimizer = machine.make_optimizer(capturable=True)
+    machine.integrate(2, optimizer)
+    machine.invalidate_forces()
+    with forces:
+        machine.forces()
+    with update:
+        optimizer.step()
     state_bytes = sum(t.numel() * t.element_size() for t in machine.state)
     total = sum(forces.bytes.values()) + sum(update.bytes.values())
     kernels = sum(forces.kernels.values()) + sum(update.kernels.values())

@@ -1,20 +1,29 @@
 """Every config key, its meaning, unit and allowed values; checked before any compute.
 
-`SCHEMA` is the single source of truth: `validate` enforces it (types, ranges, choices, unknown
-keys with a nearest-key suggestion, cross-field rules) and `schema_table` renders the README's
-key table from it. `resolve_storage_ratio` turns `alpha` / `ln_alpha` into N or M.
+`SCHEMA` is the single description of the config: `validate` enforces it (types, ranges,
+choices, unknown keys with a nearest-key suggestion, cross-field rules) and returns the config's
+MD times as MD steps (`RunSteps`), and `configuration_markdown` renders docs/configuration.md
+from it (`python -m tdlm_lightning.config --out docs/configuration.md`). `resolve_storage_ratio`
+turns `alpha` / `ln_alpha` into N or M.
 """
 
 from __future__ import annotations
 
+import argparse
 import difflib
 import logging
 import math
+import sys
 from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 from omegaconf import DictConfig, ListConfig, OmegaConf, open_dict
+
+from tdlm_lightning.kernels.backend import BACKENDS
+from tdlm_lightning.md import hyper
+from tdlm_lightning.md.clock import md_steps
 
 log = logging.getLogger(__name__)
 
@@ -84,13 +93,17 @@ SCHEMA: dict[str, Key] = {
     "machine.n_output": Key("int", "N_L, output neurons (2 for two digits)", allowed="2", check=lambda x: x == 2),
     "machine.forces": Key("choice", "force computation", choices=("analytic", "autograd")),
     "machine.dtype": Key("choice", "floating point type of the state", choices=("float32", "float64")),
+    "machine.backend": Key("choice", "which implementation runs the forces and the Langevin update; auto picks "
+                           "native on a CPU where the compiled kernels build, else torch",
+                           choices=BACKENDS),
     "dynamics.scheme": Key("choice", "Langevin integrator (baoa samples kT; paper = literal Appendix C)",
-                           choices=("baoa", "paper")),
-    "dynamics.dt": Key("float", "MD time step", unit="MD time", allowed="> 0", check=_positive),
-    "dynamics.temperature": Key("float", "kT of the heat bath", unit="energy", allowed=">= 0", check=_non_negative),
+                           choices=hyper.SCHEMES),
+    # The dynamics keys are checked by the integrator's own rules (`md.hyper.parse`), in `_check_dynamics`.
+    "dynamics.dt": Key("float", "MD time step", unit="MD time", allowed="> 0"),
+    "dynamics.temperature": Key("float", "kT of the heat bath", unit="energy", allowed=">= 0"),
     "dynamics.friction": Key("float", "friction rate: velocity damping exp(-friction*dt) per step",
-                             unit="1 / MD time", allowed=">= 0 (< 2 with scheme=paper)", check=_non_negative),
-    "dynamics.mass": Key("float", "mass of every degree of freedom", allowed="> 0", check=_positive),
+                             unit="1 / MD time", allowed=">= 0 (with scheme=paper: < 2 and friction*dt/mass < 2)"),
+    "dynamics.mass": Key("float", "mass of every degree of freedom", allowed="> 0"),
     "dynamics.init_velocity": Key("choice", "velocities at t = 0", choices=("maxwell", "zero")),
     "replicas.n_samples": Key("int", "N_s, independent initial conditions", allowed=">= 1", check=_at_least(1)),
     "replicas.n_replicas": Key("int", "N_r, replicas per sample spawned at t_w (1 = none)", allowed=">= 1",
@@ -167,50 +180,88 @@ def _check_type(key: str, spec: Key, value: Any) -> Any:
     return value
 
 
-def validate(cfg: DictConfig) -> None:
-    """Check every key of the composed config (not hydra's own node) before any compute."""
-    values = {}
-    for key, value in _leaves({k: v for k, v in cfg.items() if k != "hydra"}):
-        if key not in SCHEMA:
-            raise unknown_key_error(key)
-        values[key] = _check_type(key, SCHEMA[key], value)
+@dataclass(frozen=True)
+class RunSteps:
+    """The config's MD times as whole MD steps, converted once here and handed to the callbacks."""
+
+    total: int  # t_max
+    waiting: dict[float, int]  # each waiting time with a snapshot (replicas.t_w, observe.t_w_auto), sorted
+    spawn_t_w: float | None  # the waiting time at which replicas are spawned (None: no spawn)
+    overlaps: tuple[int, ...]  # MD steps whose full overlap matrices go to overlaps.npz
+
+    @property
+    def spawn(self) -> int | None:
+        """The MD step of the replica spawn."""
+        return None if self.spawn_t_w is None else self.waiting[self.spawn_t_w]
+
+
+def check_key(key: str, value: Any) -> Any:
+    """One key's value checked against its schema entry (type, choices, range); returns it."""
+    if key not in SCHEMA:
+        raise unknown_key_error(key)
+    return _check_type(key, SCHEMA[key], value)
+
+
+def validate(cfg: DictConfig) -> RunSteps:
+    """Check every key of the composed config (not hydra's own node) before any compute; returns its
+    MD times as MD steps."""
+    values = {key: check_key(key, value) for key, value in _leaves({k: v for k, v in cfg.items() if k != "hydra"})}
     for key in SCHEMA:
         if key not in values:
             raise ConfigError(key, f"missing ({SCHEMA[key].meaning})")
     _check_cross_fields(values)
+    return _resolve_steps(values)
 
 
-def _whole_steps(key: str, t: float, dt: float) -> None:
-    steps = round(t / dt)
-    if not math.isclose(steps * dt, t, rel_tol=1e-9, abs_tol=1e-12):
-        raise ConfigError(key, f"{t} is not a whole number of steps of dynamics.dt={dt}")
+def _steps(key: str, t: float, dt: float) -> int:
+    try:
+        return md_steps(t, dt, key)
+    except ValueError:
+        raise ConfigError(key, f"{t} is not a whole number of steps of dynamics.dt={dt}") from None
+
+
+def _resolve_steps(v: dict[str, Any]) -> RunSteps:
+    """The time rules (whole steps, t_w < t_max, overlap times within t*) and the conversion."""
+    dt, t_max, t_w = v["dynamics.dt"], v["t_max"], v["replicas.t_w"]
+    total = _steps("t_max", t_max, dt)
+    spawns = v["replicas.n_replicas"] > 1
+    if spawns and t_w is None:
+        raise ConfigError("replicas.t_w", "must be set when replicas.n_replicas > 1")
+    waiting = {}
+    if t_w is not None:
+        if t_w >= t_max:
+            raise ConfigError("replicas.t_w", f"must be < t_max={t_max}, got {t_w}")
+        waiting[float(t_w)] = _steps("replicas.t_w", t_w, dt)
+    for t in v["observe.t_w_auto"]:
+        if t >= t_max:
+            raise ConfigError("observe.t_w_auto", f"entry {t} must be < t_max={t_max}")
+        waiting[float(t)] = _steps("observe.t_w_auto", t, dt)
+    spawn = waiting[float(t_w)] if spawns else None
+    overlaps = {total} if spawns else set()
+    if v["observe.overlap_times"] is not None:
+        if not spawns:
+            raise ConfigError("observe.overlap_times", "needs replicas.n_replicas >= 2 (overlaps are between replicas)")
+        overlaps = set()
+        for t in v["observe.overlap_times"]:
+            if t > t_max - t_w:
+                raise ConfigError("observe.overlap_times", f"entry {t} lies beyond t* = t_max - t_w = {t_max - t_w}")
+            overlaps.add(spawn + _steps("observe.overlap_times", t, dt))
+    return RunSteps(total, dict(sorted(waiting.items())), float(t_w) if spawns else None, tuple(sorted(overlaps)))
+
+
+def _check_dynamics(v: dict[str, Any]) -> None:
+    """The dynamics keys by the integrator's own validation, so its rules are written once."""
+    group = {key: v[f"dynamics.{key}"] for key in ("dt", "temperature", "friction", "mass", "scheme")}
+    try:
+        hyper.parse({**group, "bounds": None})
+    except ValueError as error:
+        message = str(error)
+        key = message.split()[0].split("*")[0]  # parse's messages start with the key
+        raise ConfigError(f"dynamics.{key}", message.removeprefix(f"{key} ")) from None
 
 
 def _check_cross_fields(v: dict[str, Any]) -> None:
-    if v["dynamics.scheme"] == "paper" and v["dynamics.friction"] >= 2:
-        raise ConfigError("dynamics.friction", "must be < 2 with dynamics.scheme=paper, whose noise amplitude is "
-                                               f"sqrt(friction*(2-friction)); got {v['dynamics.friction']}")
-    dt = v["dynamics.dt"]
-    _whole_steps("t_max", v["t_max"], dt)
-    t_w = v["replicas.t_w"]
-    if v["replicas.n_replicas"] > 1 and t_w is None:
-        raise ConfigError("replicas.t_w", "must be set when replicas.n_replicas > 1")
-    if t_w is not None:
-        if t_w >= v["t_max"]:
-            raise ConfigError("replicas.t_w", f"must be < t_max={v['t_max']}, got {t_w}")
-        _whole_steps("replicas.t_w", t_w, dt)
-    for t in v["observe.t_w_auto"]:
-        if t >= v["t_max"]:
-            raise ConfigError("observe.t_w_auto", f"entry {t} must be < t_max={v['t_max']}")
-        _whole_steps("observe.t_w_auto", t, dt)
-    if v["observe.overlap_times"] is not None:
-        if v["replicas.n_replicas"] < 2:
-            raise ConfigError("observe.overlap_times", "needs replicas.n_replicas >= 2 (overlaps are between replicas)")
-        for t in v["observe.overlap_times"]:
-            if t > v["t_max"] - t_w:
-                raise ConfigError("observe.overlap_times", f"entry {t} lies beyond t* = t_max - t_w = "
-                                                           f"{v['t_max'] - t_w}")
-            _whole_steps("observe.overlap_times", t, dt)
+    _check_dynamics(v)
     high = v["guard.kinetic_temperature_max"]
     if high is not None and high <= v["guard.kinetic_temperature_min"]:
         raise ConfigError("guard.kinetic_temperature_max", f"must be > guard.kinetic_temperature_min, got {high}")
@@ -219,7 +270,14 @@ def _check_cross_fields(v: dict[str, Any]) -> None:
     if v["trainer.cuda_graph_steps"] and v["trainer.accelerator"] == "cpu":
         raise ConfigError("trainer.cuda_graph_steps", f"must be 0 with trainer.accelerator=cpu (CUDA graphs need a "
                                                       f"GPU), got {v['trainer.cuda_graph_steps']}")
-    if v["alpha"] is not None and v["ln_alpha"] is not None:
+    if v["machine.backend"] == "native" and v["trainer.accelerator"] in ("gpu", "cuda"):
+        raise ConfigError("machine.backend", "native runs the compiled CPU kernels: it needs trainer.accelerator=cpu, "
+                                             f"got {v['trainer.accelerator']}")
+    _one_ratio_form(v["alpha"], v["ln_alpha"])
+
+
+def _one_ratio_form(alpha: float | None, ln_alpha: float | None) -> None:
+    if alpha is not None and ln_alpha is not None:
         raise ConfigError("alpha", "give alpha or ln_alpha, not both")
 
 
@@ -229,21 +287,18 @@ def resolve_storage_ratio(cfg: DictConfig) -> dict[str, Any]:
     Non-integer results are rounded to the nearest integer and the rounding is logged, since
     Table S1's ln alpha values are themselves rounded (ln(2000/10) = 5.298 is listed as 5.3).
     """
-    if cfg.alpha is not None and cfg.ln_alpha is not None:
-        raise ConfigError("alpha", "give alpha or ln_alpha, not both")
+    for key in ("alpha", "ln_alpha", "fix", "data.n_train", "machine.width"):
+        check_key(key, OmegaConf.select(cfg, key))
+    _one_ratio_form(cfg.alpha, cfg.ln_alpha)
     given = "alpha" if cfg.alpha is not None else "ln_alpha" if cfg.ln_alpha is not None else None
     if given is None:
         return {}
     value = float(cfg[given])
-    if given == "alpha" and not value > 0:
-        raise ConfigError("alpha", f"must be > 0, got {value}")
     alpha = value if given == "alpha" else math.exp(value)
     if cfg.fix == "M":
         derived_key, exact = "machine.width", cfg.data.n_train / alpha
-    elif cfg.fix == "N":
-        derived_key, exact = "data.n_train", cfg.machine.width * alpha
     else:
-        raise ConfigError("fix", f"must be 'M' or 'N', got {cfg.fix!r}")
+        derived_key, exact = "data.n_train", cfg.machine.width * alpha
     rounded = int(round(exact))
     if rounded < 1:
         raise ConfigError(given, f"{given}={value} with {cfg.fix} fixed gives {derived_key}={exact:.4g} < 1")
@@ -278,7 +333,7 @@ def check_override_keys(overrides: list[str], groups: set[str]) -> None:
 
 
 def schema_table() -> str:
-    """The README's markdown table of every key."""
+    """The markdown table of every key (the body of docs/configuration.md)."""
     lines = ["| key | meaning | unit | allowed |", "|---|---|---|---|"]
     for key, spec in SCHEMA.items():
         allowed = " \\| ".join(spec.choices) if spec.choices else "true \\| false" if spec.base == "bool" \
@@ -287,3 +342,40 @@ def schema_table() -> str:
             allowed = f"null or {allowed}" if allowed else "null or a value"
         lines.append(f"| `{key}` | {spec.meaning} | {spec.unit} | {allowed} |")
     return "\n".join(lines)
+
+
+DOC_INTRO = """# Configuration
+
+Every key of the Hydra config in `conf/`: its meaning, unit and allowed values. A run checks
+every key against this table before any compute and stops with a one-line error naming the key;
+an unknown key suggests the nearest valid one. Set a key on the command line
+(`python train.py dynamics.temperature=1e-4`), through a config group (`data=torchvision`,
+`trainer=gpu`) or an experiment preset (`experiment=fig2_training`); the defaults are in
+`conf/config.yaml` and the files of its groups. Times are MD time t = step * dt; a time marked
+"whole steps" must be a whole number of steps of `dynamics.dt`.
+
+This page is generated from `tdlm_lightning.config.SCHEMA` by
+`python -m tdlm_lightning.config --out docs/configuration.md`; a test fails when the two differ.
+"""
+
+
+def configuration_markdown() -> str:
+    """docs/configuration.md: a short introduction and the key table."""
+    return f"{DOC_INTRO}\n{schema_table()}\n"
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Print the configuration page, or write it to --out."""
+    parser = argparse.ArgumentParser(prog="python -m tdlm_lightning.config", description=main.__doc__)
+    parser.add_argument("--out", default=None, help="file to write (default: print to stdout)")
+    args = parser.parse_args(argv)
+    text = configuration_markdown()
+    if args.out is None:
+        sys.stdout.write(text)
+    else:
+        Path(args.out).write_text(text)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

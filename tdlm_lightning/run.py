@@ -15,23 +15,23 @@ import torch
 from lightning.pytorch.loggers import TensorBoardLogger
 from omegaconf import DictConfig, OmegaConf
 
-from tdlm_lightning.atomic import atomic_write_text
 from tdlm_lightning.analysis.run_summary import summarize_run
-from tdlm_lightning.callbacks.checkpointing import MdCheckpoint, RunInterrupted, last_checkpoint
-from tdlm_lightning.callbacks.correlations import CorrelationMonitor
-from tdlm_lightning.callbacks.figures import RunFigures
-from tdlm_lightning.callbacks.guard import DivergenceGuard
-from tdlm_lightning.callbacks.progress import MdProgressBar
-from tdlm_lightning.callbacks.recorder import RunRecorder
-from tdlm_lightning.callbacks.replicas import ReplicaSpawner
-from tdlm_lightning.callbacks.training_monitor import TrainingMonitor
-from tdlm_lightning.config import ConfigError, resolve_storage_ratio, validate
-from tdlm_lightning.cuda_graph import GraphedSteps
+from tdlm_lightning.config import ConfigError, RunSteps, resolve_storage_ratio, validate
 from tdlm_lightning.data import TdlmDataModule
-from tdlm_lightning.machine import ThermalMachine
+from tdlm_lightning.io.atomic import atomic_write_text
+from tdlm_lightning.io.run_dir import TENSORBOARD, RunDir
+from tdlm_lightning.lightning.callbacks.checkpointing import MdCheckpoint, RunInterrupted
+from tdlm_lightning.lightning.callbacks.correlations import CorrelationMonitor
+from tdlm_lightning.lightning.callbacks.figures import RunFigures
+from tdlm_lightning.lightning.callbacks.guard import DivergenceGuard
+from tdlm_lightning.lightning.callbacks.progress import MdProgressBar
+from tdlm_lightning.lightning.callbacks.recorder import RunRecorder
+from tdlm_lightning.lightning.callbacks.replicas import ReplicaSpawner
+from tdlm_lightning.lightning.callbacks.training_monitor import TrainingMonitor
+from tdlm_lightning.lightning.cuda_graph import GraphedSteps
+from tdlm_lightning.lightning.machine import ThermalMachine
 
 log = logging.getLogger(__name__)
-RUN_INFO_FILE = "run.json"
 
 
 @dataclass
@@ -46,6 +46,15 @@ class Run:
     checkpoint: MdCheckpoint
     trainer: L.Trainer
     ckpt_path: Path | None
+    steps: RunSteps
+
+
+@dataclass(frozen=True)
+class PreparedConfig:
+    """What validating a config found: the storage-ratio resolution and its times as MD steps."""
+
+    storage_ratio: dict[str, Any]
+    steps: RunSteps
 
 
 # Bytes per state element held at once: position, velocity, force, noise and force temporaries.
@@ -76,30 +85,28 @@ def check_accelerator(cfg: DictConfig) -> None:
                                                  "(torch.cuda.is_available() is False); run with trainer=cpu")
 
 
-def prepare_config(cfg: DictConfig) -> dict[str, Any]:
+def prepare_config(cfg: DictConfig) -> PreparedConfig:
     """Resolve alpha / ln_alpha, then validate every key; raises ConfigError naming the key."""
     ratio = resolve_storage_ratio(cfg)
-    validate(cfg)
+    steps = validate(cfg)
     check_memory(cfg)
-    return ratio
+    return PreparedConfig(ratio, steps)
 
 
-def observers(cfg: DictConfig, recorder: RunRecorder, checkpoint: MdCheckpoint) -> list[L.Callback]:
+def observers(cfg: DictConfig, steps: RunSteps, recorder: RunRecorder, checkpoint: MdCheckpoint) -> list[L.Callback]:
     """The measuring callbacks in the order they must run at a shared step.
 
     The spawner runs before the correlation monitor, so that at t_w the snapshot and the t = 0
     overlaps are taken of the freshly spawned replicas.
     """
-    obs, rep = cfg.observe, cfg.replicas
+    obs = cfg.observe
     callbacks: list[L.Callback] = [TrainingMonitor(recorder, obs.points_per_decade)]
-    if rep.n_replicas > 1:
-        callbacks.append(ReplicaSpawner(rep.n_replicas, rep.t_w, checkpoint))
-    if rep.t_w is not None or obs.t_w_auto:
-        callbacks.append(CorrelationMonitor(
-            recorder, obs.points_per_decade, spawn_t_w=rep.t_w, n_replicas=rep.n_replicas,
-            t_w_auto=list(obs.t_w_auto), overlap_times=None if obs.overlap_times is None else list(obs.overlap_times),
-            test_overlaps=obs.test_overlaps))
-    callbacks.append(RunFigures(recorder, spawn_t_w=rep.t_w if rep.n_replicas > 1 else None))
+    if steps.spawn is not None:
+        callbacks.append(ReplicaSpawner(cfg.replicas.n_replicas, steps.spawn, checkpoint))
+    if steps.waiting:
+        callbacks.append(CorrelationMonitor(recorder, obs.points_per_decade, steps.waiting, spawn_t_w=steps.spawn_t_w,
+                                            overlap_steps=steps.overlaps, test_overlaps=obs.test_overlaps))
+    callbacks.append(RunFigures(recorder, spawn_t_w=steps.spawn_t_w))
     return callbacks
 
 
@@ -108,7 +115,7 @@ def resolve_checkpoint(ckpt_path: str | None, run_dir: Path) -> Path | None:
     if ckpt_path is None:
         return None
     if ckpt_path == "last":
-        path = last_checkpoint(run_dir)
+        path = RunDir(run_dir).last_checkpoint
         if not path.exists():
             log.info("ckpt_path=last: no checkpoint at %s yet, starting from t = 0", path)
             return None
@@ -121,7 +128,7 @@ def resolve_checkpoint(ckpt_path: str | None, run_dir: Path) -> Path | None:
 
 def build_run(cfg: DictConfig, run_dir: str | Path) -> Run:
     """Validate the config, check this machine can run it, and build the run (no MD step is taken here)."""
-    ratio = prepare_config(cfg)
+    prepared = prepare_config(cfg)
     check_accelerator(cfg)
     run_dir = Path(run_dir)
     ckpt_path = resolve_checkpoint(cfg.ckpt_path, run_dir)
@@ -134,13 +141,13 @@ def build_run(cfg: DictConfig, run_dir: str | Path) -> Run:
         width=m.width, depth=m.depth, n_train=d.n_train, n_input=m.n_input, n_output=m.n_output,
         n_samples=rep.n_samples, dt=dyn.dt, temperature=dyn.temperature, friction=dyn.friction, mass=dyn.mass,
         scheme=dyn.scheme, init_velocity=dyn.init_velocity, forces=m.forces, t_max=cfg.t_max, dtype=m.dtype,
-        seed=cfg.seed,
+        seed=cfg.seed, backend=m.backend,
     )
     if cfg.trainer.cuda_graph_steps:
         machine.graphed_steps = GraphedSteps(cfg.trainer.cuda_graph_steps)
     recorder = RunRecorder(run_dir)
     checkpoint = MdCheckpoint(run_dir, cfg.checkpoint.every_steps, cfg.checkpoint.on_signal)
-    callbacks = observers(cfg, recorder, checkpoint)
+    callbacks = observers(cfg, prepared.steps, recorder, checkpoint)
     if cfg.trainer.enable_progress_bar:
         callbacks.append(MdProgressBar(recorder))
     callbacks.append(recorder)  # after the observers: it flushes what they recorded
@@ -148,7 +155,7 @@ def build_run(cfg: DictConfig, run_dir: str | Path) -> Run:
         callbacks.append(DivergenceGuard(cfg.guard.kinetic_temperature_max, cfg.guard.kinetic_temperature_min,
                                          cfg.guard.window))
     callbacks.append(checkpoint)  # last: files on disk are never behind the checkpoint
-    loggers = [TensorBoardLogger(save_dir=str(run_dir), name="tensorboard", version="")] if cfg.logger.tensorboard \
+    loggers = [TensorBoardLogger(save_dir=str(run_dir), name=TENSORBOARD, version="")] if cfg.logger.tensorboard \
         else []
     trainer = L.Trainer(
         accelerator=cfg.trainer.accelerator, devices=cfg.trainer.devices, logger=loggers or False,
@@ -156,10 +163,10 @@ def build_run(cfg: DictConfig, run_dir: str | Path) -> Run:
         enable_checkpointing=False, enable_progress_bar=cfg.trainer.enable_progress_bar,
         enable_model_summary=False, deterministic=True, default_root_dir=str(run_dir),
     )
-    info = {"config": OmegaConf.to_container(cfg, resolve=True), "storage_ratio": ratio,
+    info = {"config": OmegaConf.to_container(cfg, resolve=True), "storage_ratio": prepared.storage_ratio,
             "alpha": d.n_train / m.width, "n_steps": machine.total_steps}
-    atomic_write_text(run_dir / RUN_INFO_FILE, json.dumps(info, indent=2))
-    return Run(cfg, run_dir, datamodule, machine, recorder, checkpoint, trainer, ckpt_path)
+    atomic_write_text(RunDir(run_dir).run_info, json.dumps(info, indent=2))
+    return Run(cfg, run_dir, datamodule, machine, recorder, checkpoint, trainer, ckpt_path, prepared.steps)
 
 
 def execute(run: Run) -> dict[str, Any]:
@@ -173,7 +180,6 @@ def execute(run: Run) -> dict[str, Any]:
         raise RunInterrupted(f"signal {run.checkpoint.signal_received} at MD step {run.machine.md_step}: "
                              f"checkpoint saved to {run.checkpoint.path}; resume with ckpt_path=last "
                              f"and hydra.run.dir={run.run_dir}")
-    rep = run.cfg.replicas
     summary = {
         "md_steps": run.machine.md_step,
         "time": run.machine.time,
@@ -181,13 +187,14 @@ def execute(run: Run) -> dict[str, Any]:
         # Steps integrated by this process: a resumed run started at the checkpoint's step.
         "steps_per_second": (run.machine.md_step - run.machine.resumed_at_step) / seconds if seconds > 0
         else float("nan"),
-        **summarize_run(run.recorder.table.frame(), run.cfg.machine.depth,
-                        rep.t_w if rep.n_replicas > 1 else None, run.run_dir),
+        **summarize_run(run.recorder.table.frame(), run.cfg.machine.depth, run.steps.spawn_t_w, run.run_dir),
     }
-    info_path = run.run_dir / RUN_INFO_FILE
+    info_path = RunDir(run.run_dir).run_info
     info = json.loads(info_path.read_text())
     info["summary"] = summary
     info.update(run.machine.force_paths())  # the trajectory's roundings depend on them
+    choice = run.machine.backend_choice  # and on the implementation that ran the step
+    info.update(backend=choice.name, backend_reason=choice.reason)
     info["noise_stream"] = run.trainer.optimizers[0].noise_stream  # and its noise on this (a resume keeps the saved one)
     atomic_write_text(info_path, json.dumps(info, indent=2))
     log.info("finished: %s", json.dumps(summary))

@@ -5,17 +5,25 @@ from __future__ import annotations
 import pytest
 import torch
 
-from tdlm_lightning.hamiltonian import TdlmState
-from tdlm_lightning.optim.langevin import fused_step_problem, verified_fused_step
+from tdlm_lightning.kernels import build
+from tdlm_lightning.physics.state import TdlmState
 
 # The suite's tensors are small: one intra-op thread avoids oversubscribing the 2 CI cores
 # (with other processes busy, two threads made small-op tests up to 100x slower here).
 torch.set_num_threads(1)
 
 
-needs_fused_step = pytest.mark.skipif(verified_fused_step() is None,
-                                      reason=f"fused step unavailable here: {fused_step_problem()}")
-"""Tests of the compiled CPU step: skipped (with the reason) where no C compiler builds it."""
+def _native_problem() -> str | None:
+    try:
+        build.load()
+    except build.KernelBuildError as error:
+        return str(error)
+    return None
+
+
+NATIVE_PROBLEM = _native_problem()
+needs_native = pytest.mark.skipif(NATIVE_PROBLEM is not None, reason=f"native kernels unavailable: {NATIVE_PROBLEM}")
+"""Tests of the compiled CPU kernels: skipped (with the reason) where they do not build."""
 
 
 def run_langevin(opt, x: torch.Tensor, dudx, steps: int) -> None:
@@ -27,13 +35,13 @@ def run_langevin(opt, x: torch.Tensor, dudx, steps: int) -> None:
 
 def random_state(depth: int, replicas: int, n_train: int, width: int, n_input: int, dtype=torch.float64,
                  seed: int = 0) -> tuple[TdlmState, torch.Tensor, torch.Tensor]:
-    """A uniform random state in (-1, 1) with +/-1 images and one-hot +/-1 labels."""
+    """A uniform random state in (-1, 1) (layout of `physics.state`) with +/-1 images and one-hot +/-1 labels."""
     g = torch.Generator().manual_seed(seed)
 
     def u(*shape):
         return torch.rand(*shape, generator=g, dtype=dtype) * 2 - 1
 
-    state = TdlmState(u(depth - 1, replicas, n_train, width), u(replicas, width, n_input),
+    state = TdlmState(u(depth - 1, replicas, width, n_train), u(replicas, width, n_input),
                       u(depth - 2, replicas, width, width), u(replicas, 2, width))
     images = torch.where(u(n_train, n_input) > 0, 1.0, -1.0).to(dtype)
     labels = torch.eye(2, dtype=dtype)[torch.randint(0, 2, (n_train,), generator=g)] * 2 - 1

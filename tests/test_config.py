@@ -9,11 +9,14 @@ from pathlib import Path
 
 import pytest
 import torch
+from omegaconf import OmegaConf
 
-from tdlm_lightning.config import SCHEMA, ConfigError, check_override_keys, schema_table
+from conftest import compose
+from tdlm_lightning.config import SCHEMA, ConfigError, check_key, check_override_keys, configuration_markdown, main
 from tdlm_lightning.run import build_run, prepare_config
 
 ROOT = Path(__file__).resolve().parents[1]
+CONF = ROOT / "conf"
 
 BAD = [
     ("dynamics.temperature=-1e-5", "dynamics.temperature"),
@@ -40,6 +43,7 @@ BAD = [
     ("seed=1.5", "seed"),
     ("trainer.cuda_graph_steps=50", "trainer.cuda_graph_steps"),  # on CPU
     ("trainer.cuda_graph_steps=-1", "trainer.cuda_graph_steps"),
+    ("machine.backend=cuda", "machine.backend"),
     *([("trainer.accelerator=gpu", "trainer.accelerator")] if not torch.cuda.is_available() else []),
 ]
 
@@ -54,12 +58,33 @@ def test_bad_value_names_its_key(tiny_config, override, key, tmp_path):
     assert not (tmp_path / "run").exists()  # nothing was written
 
 
-def test_paper_scheme_friction_limit_and_both_ratio_forms(tiny_config):
+def test_paper_scheme_friction_limits_and_both_ratio_forms(tiny_config):
     cfg = tiny_config("dynamics.scheme=paper", "dynamics.friction=2.0")
     with pytest.raises(ConfigError, match="dynamics.friction.*sqrt"):
         prepare_config(cfg)
+    cfg = tiny_config("dynamics.scheme=paper", "dynamics.friction=1.5", "dynamics.mass=0.005")
+    with pytest.raises(ConfigError, match="dynamics.friction.*friction\\*dt/mass must be < 2"):
+        prepare_config(cfg)
     with pytest.raises(ConfigError, match="not both"):
         prepare_config(tiny_config("alpha=5", "ln_alpha=1.6"))
+
+
+def test_native_backend_needs_a_cpu_accelerator(tiny_config):
+    with pytest.raises(ConfigError, match="'machine.backend': native runs the compiled CPU kernels"):
+        prepare_config(tiny_config("machine.backend=native", "trainer=gpu"))
+    prepare_config(tiny_config("machine.backend=native"))
+    assert tiny_config().machine.backend == "auto"
+
+
+def test_times_are_converted_to_md_steps_once(tiny_config):
+    steps = prepare_config(tiny_config("t_max=1.5", "replicas.n_replicas=2", "replicas.t_w=0.5",
+                                       "observe.t_w_auto=[0.2,0.5]", "observe.overlap_times=[0,0.3]")).steps
+    assert (steps.total, steps.spawn_t_w, steps.spawn, steps.overlaps) == (150, 0.5, 50, (50, 80))
+    assert list(steps.waiting.items()) == [(0.2, 20), (0.5, 50)]
+    default = prepare_config(tiny_config("replicas.n_replicas=2", "replicas.t_w=0.3")).steps
+    assert default.overlaps == (100,)  # t* only
+    alone = prepare_config(tiny_config("replicas.t_w=0.3")).steps  # a snapshot for c, C without a spawn
+    assert (alone.spawn, alone.waiting, alone.overlaps) == (None, {0.3: 30}, ())
 
 
 @pytest.mark.parametrize("form,value,fix,expected", [
@@ -69,7 +94,7 @@ def test_paper_scheme_friction_limit_and_both_ratio_forms(tiny_config):
 ])
 def test_storage_ratio_derives_n_or_m(tiny_config, form, value, fix, expected):
     cfg = tiny_config(f"{form}={value}", f"fix={fix}")
-    info = prepare_config(cfg)
+    info = prepare_config(cfg).storage_ratio
     for key, number in expected.items():
         section, name = key.split(".")
         assert cfg[section][name] == number
@@ -90,12 +115,52 @@ def test_a_bad_value_on_the_command_line_prints_one_line_naming_the_key(tmp_path
     result = subprocess.run([sys.executable, str(ROOT / "train.py"), "dynamics.dt=-1", f"hydra.run.dir={tmp_path}"],
                             capture_output=True, text=True, timeout=120)
     assert result.returncode != 0
-    assert "error: config key 'dynamics.dt': must be > 0, got -1" in result.stderr
+    assert "error: config key 'dynamics.dt': must be > 0, got -1.0" in result.stderr
     assert "Traceback" not in result.stderr
 
 
-def test_schema_table_lists_every_key():
-    table = schema_table()
-    assert all(f"`{key}`" in table for key in SCHEMA)
-    readme = (ROOT / "README.md").read_text()
-    assert table in readme, "README's key table is stale: paste tdlm_lightning.config.schema_table() into it"
+def test_configuration_page_is_generated_from_the_schema(tmp_path, capsys):
+    page = configuration_markdown()
+    assert all(f"| `{key}` |" in page for key in SCHEMA)
+    committed = (ROOT / "docs" / "configuration.md").read_text()
+    assert committed == page, "docs/configuration.md is stale: python -m tdlm_lightning.config --out docs/configuration.md"
+    assert main(["--out", str(tmp_path / "page.md")]) == 0
+    assert (tmp_path / "page.md").read_text() == page
+    assert main([]) == 0
+    assert capsys.readouterr().out == page
+
+
+def _yaml_leaves(node: dict, prefix: str = ""):
+    for key, value in node.items():
+        dotted = f"{prefix}{key}"
+        if isinstance(value, dict) and dotted not in SCHEMA:
+            yield from _yaml_leaves(value, dotted + ".")
+        else:
+            yield dotted, value
+
+
+CONF_FILES = sorted(p.relative_to(CONF) for p in CONF.rglob("*.yaml") if p.relative_to(CONF).parts[0] != "hydra")
+
+
+@pytest.mark.parametrize("path", CONF_FILES, ids=str)
+def test_every_conf_file_sets_schema_keys_to_allowed_values(path):
+    """Group files hold keys of their group; experiment presets and config.yaml hold full keys."""
+    raw = OmegaConf.to_container(OmegaConf.load(CONF / path), resolve=False)
+    raw = {k: v for k, v in raw.items() if k not in ("defaults", "hydra")}
+    group = path.parts[0] if len(path.parts) > 1 and path.parts[0] != "experiment" else None
+    for key, value in _yaml_leaves(raw, f"{group}." if group else ""):
+        if isinstance(value, str) and "${" in value:  # an interpolation, resolved when composed
+            assert key in SCHEMA, key
+        else:
+            check_key(key, value)
+
+
+GROUP_OPTIONS = sorted(f"{p.parent.name}={p.stem}" for p in CONF.glob("*/*.yaml"))
+
+
+@pytest.mark.parametrize("option", GROUP_OPTIONS)
+def test_every_group_option_composes_to_exactly_the_schema(option):
+    cfg = compose([option])
+    prepare_config(cfg)  # every schema key present, no other key, every value allowed
+    keys = {k for k, _ in _yaml_leaves(OmegaConf.to_container(cfg, resolve=True))}
+    assert keys == set(SCHEMA)

@@ -12,32 +12,18 @@ import pytest
 import torch
 from graph_emulation import EmulatedGraphBackend, HostSyncDuringCapture
 
-from tdlm_lightning import bench, cuda_graph, force_tail, hamiltonian, marked_pixels, upper_layers
-from tdlm_lightning.cuda_graph import WARMUP_STEPS, GraphedSteps
-from tdlm_lightning.optim import LangevinOptimizer
+import bench
+from tdlm_lightning.lightning.cuda_graph import WARMUP_STEPS, GraphedSteps
+from tdlm_lightning.lightning.machine import ThermalMachine
+from tdlm_lightning.md import LangevinOptimizer
 
 CHUNKS = (3, 23, 1, 17, 40)  # blocks, remainders, a chunk too short for any block
 
 
-_tail_kernel = force_tail.verified_tail_kernel
-_upper_kernel = upper_layers.checked_upper_kernel  # on any CPU, as the forces use it with AVX-512
-
-
-@pytest.fixture(autouse=True)
-def eager_force_kernels(monkeypatch):
-    """The compiled force tail, marked-pixel gathers and upper layers (CPU-only; CUDA runs none of
-    them) are C calls the emulation cannot record.
-
-    Left on, the check after capture catches them: the replay misses their work, differs, and the
-    machine stays eager (the fallback test below shows the same with a deliberately wrong replay).
-    """
-    monkeypatch.setattr(force_tail, "verified_tail_kernel", lambda: None)
-    monkeypatch.setattr(hamiltonian, "verified_marked_kernel", lambda: None)
-    monkeypatch.setattr(hamiltonian, "verified_upper_kernel", lambda: None)
-
-
 def machine_and_optimizer(graph: GraphedSteps | None = None, device: str = "cpu"):
-    machine = bench.make_machine(bench.parse_args(f"--M 30 --N 4 --L 4 --replicas 2 --device {device}".split()))
+    """The torch backend: what a GPU runs (a capturable step is never the compiled CPU one)."""
+    machine = bench.make_machine(bench.parse_args(f"--M 30 --N 4 --L 4 --replicas 2 --device {device} "
+                                                  "--backend torch".split()))
     machine.graphed_steps = graph
     return machine, machine.make_optimizer(capturable=True, generator=torch.Generator(device).manual_seed(5))
 
@@ -51,8 +37,7 @@ def trajectory(machine, optimizer, chunks=CHUNKS, spawn_after: int | None = None
                      [optimizer.state[p]["velocity"].clone() for p in machine.parameters()],
                      machine.energies().clone(), optimizer.generator.get_state()))
         if i == spawn_after:
-            machine.spawn_replicas(2)
-            optimizer.resample_velocities()
+            machine.spawn_replicas(2)  # fresh velocities from the integrator the machine last ran
     return seen
 
 
@@ -165,7 +150,7 @@ def test_a_failed_capture_or_check_falls_back_to_the_eager_trajectory(backend, w
         graphed = trajectory(machine, optimizer)
     assert_same(graphed, eager)
     assert why in graph.problem and graph.captures == 1
-    assert graph.block(machine._graph_key(optimizer)) == 0  # given up: no second capture
+    assert graph.block(machine._graph_program(optimizer).key) == 0  # given up: no second capture
 
 
 def test_no_memory_for_the_check_falls_back_to_the_eager_trajectory(monkeypatch):
@@ -173,31 +158,17 @@ def test_no_memory_for_the_check_falls_back_to_the_eager_trajectory(monkeypatch)
         def clone(self):
             raise torch.OutOfMemoryError("CUDA out of memory. Tried to allocate 20.00 GiB")
 
-    monkeypatch.setattr(cuda_graph, "_dynamic_tensors", lambda machine, optimizer: [NoMemory()])
+    program = ThermalMachine._graph_program
+
+    def without_memory(machine, optimizer):
+        made = program(machine, optimizer)
+        made.tensors = [NoMemory()]
+        return made
+
+    monkeypatch.setattr(ThermalMachine, "_graph_program", without_memory)
     eager = trajectory(*machine_and_optimizer())
     graph = GraphedSteps(5, EmulatedGraphBackend())
     with pytest.warns(UserWarning, match="no memory for the check"):
-        graphed = trajectory(*machine_and_optimizer(graph))
-    assert_same(graphed, eager)
-
-
-@pytest.mark.parametrize("kernel", ["force tail", "marked-pixel gathers", "upper layers"])
-def test_work_hidden_from_the_graph_is_caught_by_the_check(monkeypatch, kernel):
-    """A C call (a compiled force kernel) is not in the recorded graph: the check must see it."""
-    if kernel == "force tail":
-        monkeypatch.setattr(force_tail, "verified_tail_kernel", _tail_kernel)
-        compiled = force_tail.verified_tail_kernel()
-    elif kernel == "upper layers":
-        monkeypatch.setattr(hamiltonian, "verified_upper_kernel", _upper_kernel)
-        compiled = hamiltonian.verified_upper_kernel()
-    else:
-        monkeypatch.setattr(hamiltonian, "verified_marked_kernel", marked_pixels.verified_marked_kernel)
-        compiled = hamiltonian.verified_marked_kernel()
-    if compiled is None:
-        pytest.skip(f"compiled {kernel} unavailable here")
-    eager = trajectory(*machine_and_optimizer())
-    graph = GraphedSteps(5, EmulatedGraphBackend())
-    with pytest.warns(UserWarning, match="differs from the eager steps"):
         graphed = trajectory(*machine_and_optimizer(graph))
     assert_same(graphed, eager)
 
@@ -211,33 +182,24 @@ def test_a_non_capturable_optimizer_is_refused_before_capture():
     assert graph.captures == 0 and machine.md_step == 20 and "not capturable" in graph.problem
 
 
-def test_only_the_capturable_step_survives_capture():
-    """The emulation refuses host reads, and the CPU step's box check is one: capturable=True drops it."""
+def test_the_capturable_step_makes_no_host_read():
+    """The emulation refuses host reads (a CUDA capture would): the capturable step has none."""
     x = torch.nn.Parameter(torch.zeros(70_000))
     x.grad = torch.zeros_like(x)
-    for capturable in (False, True):
-        optimizer = LangevinOptimizer([x], dt=0.1, temperature=1.0, friction=1.0, bounds=(-1.0, 1.0),
-                                      fused_step=False, prefetch_noise=False, capturable=capturable)
-        optimizer.step()  # prepared outside the capture, as in GraphedSteps' warm-up
-        if not capturable:
-            with pytest.raises(HostSyncDuringCapture):
-                EmulatedGraphBackend().capture(optimizer.step, optimizer.generator)
-            continue
-        replay = EmulatedGraphBackend().capture(optimizer.step, optimizer.generator)
-        before = x.detach().clone()
-        replay()
-        assert not torch.equal(x, before)  # the replay moved the particles
+    optimizer = LangevinOptimizer([x], dt=0.1, temperature=1.0, friction=1.0, bounds=(-1.0, 1.0), capturable=True)
+    optimizer.step()  # prepared outside the capture, as in GraphedSteps' warm-up
+    replay = EmulatedGraphBackend().capture(optimizer.step, optimizer.generator)
+    before = x.detach().clone()
+    replay()
+    assert not torch.equal(x, before)  # the replay moved the particles
 
 
-def test_capturable_excludes_what_a_graph_cannot_hold():
+def test_capturable_excludes_the_compiled_step():
     x = torch.nn.Parameter(torch.zeros(4))
-    for option in ("fused_step", "prefetch_noise"):
-        with pytest.raises(ValueError, match=f"capturable=True excludes {option}"):
-            LangevinOptimizer([x], dt=0.1, temperature=1.0, friction=1.0, capturable=True, **{option: True})
-    with pytest.raises(ValueError, match="capturable must be None, True or False"):
-        LangevinOptimizer([x], dt=0.1, temperature=1.0, friction=1.0, capturable="yes")
+    with pytest.raises(ValueError, match="capturable"):
+        LangevinOptimizer([x], dt=0.1, temperature=1.0, friction=1.0, capturable=True, fused=True)
     optimizer = LangevinOptimizer([x], dt=0.1, temperature=1.0, friction=1.0, capturable=True)
-    assert optimizer.capturable and not optimizer.uses_fused_step and optimizer.capture_key() is not None
+    assert optimizer.capturable and not optimizer.fused and optimizer.capture_key() is not None
     assert LangevinOptimizer([x], dt=0.1, temperature=1.0, friction=1.0).capture_key() is None  # CPU default
 
 

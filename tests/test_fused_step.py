@@ -1,162 +1,158 @@
-"""The compiled one-pass CPU step gives the eager step's numbers bit for bit, or is not used."""
+"""The compiled one-pass step gives the numbers of the eager steps bit for bit, on any thread count."""
 
 from __future__ import annotations
 
-import warnings
+import math
 
 import pytest
 import torch
 
-from conftest import needs_fused_step
-from tdlm_lightning import bench, native
-from tdlm_lightning.optim import LangevinOptimizer, fused, langevin, philox
+from conftest import needs_native
+from tdlm_lightning.md import LangevinOptimizer, fused, functional
+from tdlm_lightning.md.hyper import parse
+from tdlm_lightning.md.philox import PhiloxNoise
+
+pytestmark = needs_native
+
+PROBE = 3 * 512 + 37
+"""Elements per probe: several of the kernel's blocks and a ragged end."""
+BOUNDS = [(-1.0, 1.0), (-0.3, 0.9), None]  # widths 2 (a power of two) and 1.2 (rounds), and no walls
+MODES = ["buffer", "philox", "damp", "none"]  # noise from a buffer, made in the kernel, damping only, neither
 
 
-def _optimizer(params, fused_step, **kw):
-    return LangevinOptimizer(params, generator=torch.Generator().manual_seed(5), fused_step=fused_step,
-                             prefetch_noise=False, **kw)
+def _probe(dtype: torch.dtype, n: int = PROBE, seed: int = 0) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Positions, velocities and gradients that stay inside, leave the box by less and by more than
+    its width (many bounces), land on a wall, start on or beyond one, and carry NaNs and infinities."""
+    g = torch.Generator().manual_seed(seed)
+    x = (torch.rand(n, generator=g, dtype=torch.float64) * 2 - 1) * 0.999
+    speed = torch.tensor([1e-2, 1.0, 1e2, 3e2, 1e4], dtype=torch.float64)[torch.arange(n) % 5]
+    v = torch.randn(n, generator=g, dtype=torch.float64) * speed
+    grad = torch.randn(n, generator=g, dtype=torch.float64)
+    x[7], v[7], grad[7] = 1.0, 0.0, 0.0        # on the wall, at rest
+    x[8], v[8], grad[8] = 0.9, 2.0, 0.0        # lands exactly on a wall after the first drift (dt = 0.1)
+    x[9], v[9] = 3.5, 0.0                      # starts outside
+    x[10], v[10] = -0.0, -0.0                  # signed zeros
+    grad[11] = math.nan
+    x[12] = math.nan
+    v[13] = math.inf
+    x[14], v[14] = 0.5, 1e30                   # far beyond any box in one drift
+    return x.to(dtype), v.to(dtype), grad.to(dtype)
 
 
-@needs_fused_step
-def test_the_kernel_is_used_by_default_on_cpu_unless_turned_off(monkeypatch):
-    monkeypatch.delenv("TDLM_NATIVE", raising=False)  # the suite may run with the kernels off
-    p = torch.nn.Parameter(torch.zeros(10))
-    assert _optimizer([p], None, dt=0.1, temperature=1.0, friction=1.0).uses_fused_step
-    assert not _optimizer([p], False, dt=0.1, temperature=1.0, friction=1.0).uses_fused_step
-    monkeypatch.setenv("TDLM_NATIVE", "0")
-    assert not _optimizer([p], None, dt=0.1, temperature=1.0, friction=1.0).uses_fused_step
-    assert _optimizer([p], True, dt=0.1, temperature=1.0, friction=1.0).uses_fused_step  # asked for explicitly
+def _run(impl: str, dtype: torch.dtype, scheme: str, mode: str, bounds, n: int = PROBE):
+    """x, v after one functional step on the probe by ``impl`` ("single", "foreach" or "fused")."""
+    temperature, friction = (0.7, 0.8) if mode in ("buffer", "philox") else (0.0, 0.8 if mode == "damp" else 0.0)
+    hyper = parse(dict(dt=0.1, temperature=temperature, friction=friction, mass=1.3, bounds=bounds, scheme=scheme))
+    x, v, grad = _probe(dtype, n)
+    noise = None
+    if mode == "buffer":
+        noise = [torch.randn(n, generator=torch.Generator().manual_seed(1), dtype=dtype) * hyper.noise_std]
+    elif mode == "philox":
+        noise = PhiloxNoise((0x1234, 0xFEDCBA98), 2**33 + 5, (70,))
+    functional.step(hyper, [x], [grad], [v], noise, foreach=impl == "foreach", fused=impl == "fused")
+    return x, v
 
 
-def _machine_run(fused_step: bool, dtype: str, scheme: str, bounds=True, steps: int = 150):
-    """A small TDLM at a temperature high enough that many coordinates hit the walls."""
-    machine = bench.make_machine(bench.parse_args(f"--M 40 --N 4 --L 4 --replicas 3 --dtype {dtype}".split()))
-    optimizer = _optimizer(machine.parameters(), fused_step, dt=5e-2, temperature=0.3, friction=0.5,
-                           bounds=bench.WALLS if bounds else None, scheme=scheme)
-    machine.integrate(steps, optimizer)
-    return [p.detach().clone() for p in machine.parameters()], [optimizer.state[p]["velocity"].clone()
-                                                                 for p in machine.parameters()]
+def _same(a: torch.Tensor, b: torch.Tensor) -> bool:
+    """The same bits: values, signs of zeros and NaNs in the same places."""
+    return torch.equal(a.view(torch.int64 if a.dtype == torch.float64 else torch.int32),
+                       b.view(torch.int64 if b.dtype == torch.float64 else torch.int32)) or (
+        torch.equal(torch.isnan(a), torch.isnan(b)) and torch.equal(torch.signbit(a), torch.signbit(b))
+        and torch.equal(a.nan_to_num(0.0), b.nan_to_num(0.0)))
 
 
-@needs_fused_step
-@pytest.mark.parametrize("dtype", ["float32", "float64"])
+@pytest.mark.parametrize("bounds", BOUNDS)
+@pytest.mark.parametrize("mode", MODES)
 @pytest.mark.parametrize("scheme", ["baoa", "paper"])
-def test_a_tdlm_trajectory_is_the_same_bit_for_bit_with_the_kernel_and_without(dtype, scheme):
-    torch.manual_seed(0)
-    eager = _machine_run(False, dtype, scheme)
-    torch.manual_seed(0)
-    compiled = _machine_run(True, dtype, scheme)
-    for a, b in zip(eager[0] + eager[1], compiled[0] + compiled[1]):
-        assert torch.equal(a, b)
-    torch.manual_seed(0)
-    free = _machine_run(False, dtype, scheme, bounds=False)
-    assert max(p.abs().max().item() for p in free[0]) > 1  # without walls they leave: the walls acted
-    assert max(p.abs().max().item() for p in compiled[0]) < 1
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_fused_foreach_and_single_tensor_steps_are_bit_identical(dtype, scheme, mode, bounds):
+    single, foreach, compiled = (_run(impl, dtype, scheme, mode, bounds) for impl in ("single", "foreach", "fused"))
+    for a, b, c in zip(single, foreach, compiled):
+        assert _same(a, b) and _same(a, c)
+    x = compiled[0]
+    if bounds is not None:  # every coordinate that is not NaN ends strictly inside
+        low, high = bounds
+        finite = ~torch.isnan(x)
+        assert bool(((x[finite] > low) & (x[finite] < high)).all()) and not finite.all()
 
 
-@needs_fused_step
-def test_loose_and_odd_parameters_mix_kernel_and_eager_calls_with_the_same_numbers():
-    def run(fused_step):
-        g = torch.Generator().manual_seed(0)
-        contiguous = torch.nn.Parameter(torch.rand(33, 7, generator=g, dtype=torch.float64) * 2 - 1)
-        strided = torch.nn.Parameter((torch.rand(9, 8, generator=g, dtype=torch.float64) * 2 - 1).T)
-        strided32 = torch.nn.Parameter((torch.rand(6, 5, generator=g) * 2 - 1).T)  # not contiguous: eager
-        params = [contiguous, strided, strided32]
-        opt = _optimizer(params, fused_step, dt=0.2, temperature=0.5, friction=1.0, bounds=(-1.0, 1.0))
-        for _ in range(30):
-            for p in params:
-                p.grad = -3.0 * p.detach()
-            opt.step()
-        return params, opt
-
-    eager, compiled = run(False), run(True)
-    assert len(compiled[1]._prepared.fused_calls) == 1 and len(compiled[1]._prepared.eager_calls) == 2
-    for p, q in zip(eager[0], compiled[0]):
-        assert torch.equal(p, q) and torch.equal(eager[1].state[p]["velocity"], compiled[1].state[q]["velocity"])
+def test_the_probe_reaches_every_wall_branch():
+    x, v, grad = _probe(torch.float64)
+    after = x + 0.05 * (v - 0.1 * grad)  # about the first drift
+    overshoot = torch.where(after > 1, after - 1, torch.where(after < -1, -1 - after, 0.0))
+    assert (overshoot == 0).any() and ((0 < overshoot) & (overshoot < 2)).any() and (overshoot > 4).any()
+    x1, v1 = _run("fused", torch.float64, "baoa", "none", (-1.0, 1.0))
+    flipped = torch.sign(v1) == -torch.sign(v)
+    assert flipped.any() and (~flipped).any()  # odd and even numbers of bounces
+    assert x1[7] == torch.nextafter(torch.tensor(1.0, dtype=torch.float64), torch.tensor(0.0, dtype=torch.float64))
+    assert math.isnan(x1[12]) and math.isnan(x1[11])  # a NaN stays NaN
 
 
-class _Perturbed:
-    """The real kernel, then one element of x moved by one ulp (or the walls left out)."""
-
-    def __init__(self, kernel: fused.FusedStep, skip_walls: bool = False) -> None:
-        self.kernel, self.skip_walls, self.path = kernel, skip_walls, kernel.path
-
-    def __call__(self, x, v, g, noise, params):
-        if self.skip_walls:
-            params = fused.StepParams(*(getattr(params, name) for name, _ in fused.StepParams._fields_))
-            params.walls = 0
-        self.kernel(x, v, g, noise, params)
-        if not self.skip_walls:
-            x[3] = torch.nextafter(x[3], torch.tensor(2.0, dtype=x.dtype))
-
-
-@needs_fused_step
-@pytest.mark.parametrize("skip_walls", [False, True])
-def test_the_load_time_check_catches_a_kernel_that_rounds_or_reflects_differently(skip_walls):
-    kernel = langevin.verified_fused_step()
-    assert langevin.fused_step_mismatch(kernel) is None
-    assert langevin.fused_step_mismatch(_Perturbed(kernel, skip_walls)) is not None
-
-
-def test_without_a_compiler_the_eager_step_runs_and_asking_for_the_kernel_fails_clearly(monkeypatch, tmp_path):
-    monkeypatch.delenv("TDLM_NATIVE", raising=False)  # the suite may run with the kernels off
-    monkeypatch.setenv("CC", str(tmp_path / "no-such-cc"))
-    monkeypatch.setenv("TDLM_CACHE_DIR", str(tmp_path / "cache"))
-    monkeypatch.setattr(native, "load", native.load.__wrapped__)  # uncached for this test
-    monkeypatch.setattr(langevin, "verified_fused_step", langevin.verified_fused_step.__wrapped__)
-    p = torch.nn.Parameter(torch.zeros(10))
-    with warnings.catch_warnings(record=True) as caught:
-        warnings.simplefilter("always")
-        opt = _optimizer([p], None, dt=0.1, temperature=1.0, friction=1.0)
-    assert not opt.uses_fused_step
-    assert any("no-such-cc" in str(w.message) for w in caught)
-    p.grad = torch.ones(10)
-    opt.step()
-    assert torch.isfinite(p).all()
-    with pytest.raises(RuntimeError, match="fused_step=True.*no-such-cc"), pytest.warns(RuntimeWarning):
-        _optimizer([p], True, dt=0.1, temperature=1.0, friction=1.0)
-
-
-@needs_fused_step
-def test_the_library_is_built_once_per_cache_and_loads_from_it(monkeypatch, tmp_path):
-    monkeypatch.setenv("TDLM_CACHE_DIR", str(tmp_path))
-    monkeypatch.setattr(native, "load", native.load.__wrapped__)  # uncached for this test
-    first = fused.FusedStep(native.load(fused.SOURCE))
-    built = list(tmp_path.glob("fused_step-*.so"))
-    assert len(built) == 1 and first.path == built[0] and not list(tmp_path.glob("*.partial"))
-    stamp = built[0].stat().st_mtime_ns
-    second = fused.FusedStep(native.load(fused.SOURCE))
-    assert second.path == built[0] and built[0].stat().st_mtime_ns == stamp
-    assert langevin.fused_step_mismatch(second) is None
-
-
-def test_fused_step_must_be_a_bool():
-    with pytest.raises(ValueError, match="fused_step"):
-        _optimizer([torch.nn.Parameter(torch.zeros(3))], "yes", dt=0.1, temperature=1.0, friction=1.0)
-
-
-@needs_fused_step
-def test_the_kernel_split_over_threads_gives_the_same_numbers():
-    """With two intra-op threads a large parameter is split over two kernel threads."""
-    assert fused.MIN_PER_THREAD * 2 < 300_000
-
-    def run(fused_step):
-        g = torch.Generator().manual_seed(2)
-        p = torch.nn.Parameter(torch.rand(300_001, generator=g) * 2 - 1)  # an odd split
-        opt = _optimizer([p], fused_step, dt=0.5, temperature=0.5, friction=1.0, bounds=(-1.0, 1.0),
-                         init_velocity="zero")
-        for _ in range(5):
-            p.grad = 4.0 * p.detach()
-            opt.step()
-        return p.detach(), opt.state[p]["velocity"], opt.noise_path
-
+@pytest.mark.parametrize("mode", ["buffer", "philox"])
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_one_thread_or_two_give_the_same_bits(dtype, mode):
+    n = 5 * 32768 + 999  # several of the kernel's parallel chunks and a ragged one
     threads = torch.get_num_threads()
-    torch.set_num_threads(2)
     try:
-        eager, compiled = run(False), run(True)
+        torch.set_num_threads(1)
+        one = _run("fused", dtype, "baoa", mode, (-1.0, 1.0), n)
+        torch.set_num_threads(2)
+        two = _run("fused", dtype, "baoa", mode, (-1.0, 1.0), n)
     finally:
         torch.set_num_threads(threads)
-    assert torch.equal(eager[0], compiled[0]) and torch.equal(eager[1], compiled[1])
-    assert (compiled[1] != 0).all()  # from zero velocities: every element was updated, on both threads
-    if philox.verified_philox() is not None:  # each thread made its part of the noise, from its offset
-        assert compiled[2] == "made inside the fused step" and eager[2] == "drawn in the step"
+    assert all(_same(a, b) for a, b in zip(one, two))
+    assert all(_same(a, b) for a, b in zip(one, _run("single", dtype, "baoa", mode, (-1.0, 1.0), n)))
+
+
+def test_non_contiguous_parameters_take_the_fused_step_with_the_same_numbers():
+    def run(fused_step: bool):
+        g = torch.Generator().manual_seed(0)
+        flat = torch.nn.Parameter(torch.rand(33, 7, generator=g, dtype=torch.float64) * 2 - 1)
+        strided = torch.nn.Parameter((torch.rand(9, 8, generator=g, dtype=torch.float64) * 2 - 1).T)
+        opt = LangevinOptimizer([flat, strided], dt=0.2, temperature=0.5, friction=1.0, bounds=(-1.0, 1.0),
+                                generator=torch.Generator().manual_seed(5), fused=fused_step, noise="philox")
+        for _ in range(30):
+            for p in (flat, strided):
+                p.grad = -3.0 * p.detach()
+            opt.step()
+        return [flat.detach(), strided.detach()] + [opt.state[p]["velocity"] for p in (flat, strided)]
+
+    for a, b in zip(run(False), run(True)):
+        assert torch.equal(a, b)
+
+
+def test_the_optimizer_uses_the_compiled_step_where_it_can():
+    p = torch.nn.Parameter(torch.zeros(10))
+    make = lambda **kw: LangevinOptimizer([p], dt=0.1, temperature=1.0, friction=1.0, **kw)  # noqa: E731
+    default = make()
+    assert default.fused and default.noise_stream == "philox"
+    assert not make(fused=False).fused and make(fused=False).noise_stream == "torch"
+    assert not make(capturable=True).fused
+    half = torch.nn.Parameter(torch.zeros(3, dtype=torch.float16))
+    assert not LangevinOptimizer([half], dt=0.1, temperature=1.0, friction=1.0).fused
+    with pytest.raises(ValueError, match="fused=True.*float16"):
+        LangevinOptimizer([half], dt=0.1, temperature=1.0, friction=1.0, fused=True)
+    with pytest.raises(AttributeError):
+        default.fused = False  # read-only
+    for bad in ("yes", 1):
+        with pytest.raises(ValueError, match="fused"):
+            make(fused=bad)
+
+
+def test_misuse_of_the_op_is_a_clear_error():
+    x, v, g = (torch.zeros(8) for _ in range(3))
+    base = dict(scheme="baoa", kick=-0.1, drift=0.05, damping=1.0)
+    cases = [
+        ((x, v, g[:4]), {}, "grad has 4 elements"),
+        ((x, v.double(), g), {}, "v has dtype Double"),
+        ((x, torch.zeros(8, 2)[:, 0], g), {}, "v must be contiguous"),
+        ((x.half(), v.half(), g.half()), {}, "float32 or float64"),
+        ((x, x, g), {}, "must not share memory"),
+        ((x, v, g), {"scheme": "verlet"}, "scheme"),
+        ((x, v, g), {"bounds": (1.0, -1.0)}, "bounds"),
+        ((x, v, g), {"noise": torch.zeros(8), "philox": (1, 2, 3, 4)}, "not both"),
+        ((x, v, g), {"philox": (2**32, 0, 0, 0)}, "32-bit"),
+    ]
+    for args, overrides, message in cases:
+        with pytest.raises(RuntimeError, match=message):
+            fused.langevin_step_(*args, **{**base, **overrides})

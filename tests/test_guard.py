@@ -7,7 +7,7 @@ import math
 import pytest
 import torch
 
-from tdlm_lightning.callbacks.guard import DivergenceError
+from tdlm_lightning.lightning.callbacks.guard import DivergenceError
 from tdlm_lightning.run import build_run, execute
 
 

@@ -13,11 +13,11 @@ import math
 
 import pytest
 import torch
+from scipy import stats
 
-from conftest import run_langevin as _run
+from conftest import NATIVE_PROBLEM, needs_native as native, run_langevin as _run
 
-from tdlm_lightning.optim import LangevinOptimizer, philox, reflect_
-from tdlm_lightning.optim.packing import pack
+from tdlm_lightning.md import LangevinOptimizer, fused, reflect_
 
 
 def _snapshots(opt, x, dudx, burn_in: int, n_snap: int, every: int, observable) -> float:
@@ -30,13 +30,13 @@ def _snapshots(opt, x, dudx, burn_in: int, n_snap: int, every: int, observable) 
     return total / n_snap
 
 
-@pytest.mark.parametrize("bounds", [None, (-10.0, 10.0)])
-def test_equipartition_harmonic_baoa(bounds):
+@pytest.mark.parametrize(("bounds", "fused_step"), [(None, False), ((-10.0, 10.0), None)])  # torch stream, default
+def test_equipartition_harmonic_baoa(bounds, fused_step):
     # U = k x^2/2 with m != 1: BAOA samples Var(x) = kT/k and <m v^2> = kT exactly at any dt.
     torch.manual_seed(0)
     k, m, kt, dt = 4.0, 2.5, 0.7, 0.1
     x = torch.nn.Parameter(torch.zeros(100_000))
-    opt = LangevinOptimizer([x], dt=dt, temperature=kt, friction=1.0, mass=m, bounds=bounds)
+    opt = LangevinOptimizer([x], dt=dt, temperature=kt, friction=1.0, mass=m, bounds=bounds, fused=fused_step)
     dudx = lambda y: k * y  # noqa: E731
     # Burn-in t = 10 (relaxation ~ exp(-friction t) = 5e-5). Snapshots 2 time units apart are
     # ~independent (correlation exp(-2) = 0.14): 10 x 1e5 samples, so each second moment has a
@@ -75,6 +75,27 @@ def test_constant_force_between_walls_samples_truncated_exponential():
         2 * math.sinh(bh)
     )
     assert near_wall / 1e6 == pytest.approx(exact, rel=0.10)
+
+
+def test_free_particles_between_walls_stay_uniform_with_no_mass_on_the_walls():
+    # U = 0 on (-1, 1): the uniform density is stationary, and the walls must neither pile
+    # walkers onto themselves nor push them away.
+    torch.manual_seed(8)
+    x = torch.nn.Parameter(torch.rand(100_000) * 2 - 1)
+    opt = LangevinOptimizer([x], dt=0.05, temperature=1.0, friction=1.0, bounds=(-1.0, 1.0))
+    _run(opt, x, torch.zeros_like, 100)  # t = 5: each walker crosses the box (|v| ~ 1) a few times
+    near, eps = 0, 1e-3
+    for _ in range(5):
+        _run(opt, x, torch.zeros_like, 20)
+        y = x.detach().double()
+        # KS against U(-1, 1) at significance 1e-3: resolves a CDF error of 1.95/sqrt(1e5) = 0.006.
+        assert stats.kstest(y.numpy(), "uniform", args=(-1.0, 2.0)).pvalue > 1e-3
+        assert bool((y.abs() < 1).all())
+        near += int((1 - y.abs() < eps).sum())
+    # Within eps of either wall: 2 eps / 2 of the mass, 100 expected per snapshot, 500 in five
+    # (Poisson sd 22); 20% is 4.5 sigma. A clamp instead of the reflection would leave each walker
+    # that crossed in the last drift (~1%, 10x that) on a wall.
+    assert near / 5e5 == pytest.approx(eps, rel=0.2)
 
 
 def _mirror(x: float, distance: float, low: float, high: float) -> tuple[float, float]:
@@ -169,7 +190,8 @@ def test_baoa_is_time_reversible_with_walls():
     assert torch.allclose(-(v - dt * dudx(x.detach()) / m), v0, rtol=0, atol=1e-9)
 
 
-def _two_group_setup(dtype: torch.dtype, foreach: bool | None = None, seed: int = 0, noise: str | None = None):
+def _two_group_setup(dtype: torch.dtype, foreach: bool | None = None, seed: int = 0, noise: str | None = None,
+                     fused_step: bool | None = False):
     """Three params in two groups: walls + baoa + a mass, and the paper scheme (all T > 0)."""
     torch.manual_seed(seed)
     a = torch.nn.Parameter(torch.rand(3, 4, dtype=dtype) * 2 - 1)
@@ -179,7 +201,8 @@ def _two_group_setup(dtype: torch.dtype, foreach: bool | None = None, seed: int 
         {"params": [a, b], "bounds": (-1.0, 1.0), "mass": 2.0},
         {"params": [c], "scheme": "paper", "friction": 0.3},
     ]
-    opt = LangevinOptimizer(groups, dt=0.1, temperature=0.5, friction=1.0, foreach=foreach, noise=noise)
+    opt = LangevinOptimizer(groups, dt=0.1, temperature=0.5, friction=1.0, foreach=foreach, noise=noise,
+                            fused=fused_step)
     return opt, [a, b, c]
 
 
@@ -190,13 +213,15 @@ def _steps(opt, params, n: int) -> None:
         opt.step()
 
 
-@pytest.mark.parametrize("noise", ["philox", "torch"])
+@pytest.mark.parametrize(("noise", "fused_step"), [("torch", False), pytest.param("torch", True, marks=native),
+                                                   pytest.param("philox", True, marks=native),
+                                                   pytest.param("philox", False, marks=native)])
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
-def test_seed_determinism_and_exact_resume(dtype, noise):
-    opt1, p1 = _two_group_setup(dtype, noise=noise)
-    opt2, p2 = _two_group_setup(dtype, noise=noise)
-    opt3, p3 = _two_group_setup(dtype, seed=1, noise=noise)
-    assert opt1.noise_stream == noise
+def test_seed_determinism_and_exact_resume(dtype, noise, fused_step):
+    opt1, p1 = _two_group_setup(dtype, noise=noise, fused_step=fused_step)
+    opt2, p2 = _two_group_setup(dtype, noise=noise, fused_step=fused_step)
+    opt3, p3 = _two_group_setup(dtype, seed=1, noise=noise, fused_step=fused_step)
+    assert opt1.noise_stream == noise and opt1.fused == fused_step
     for opt, ps in ((opt1, p1), (opt2, p2), (opt3, p3)):
         _steps(opt, ps, 7)
     assert all(torch.equal(u, w) for u, w in zip(p1, p2))
@@ -207,7 +232,8 @@ def test_seed_determinism_and_exact_resume(dtype, noise):
     saved = [p.detach().clone() for p in p1]
     _steps(opt1, p1, 5)
 
-    fresh, q = _two_group_setup(dtype, seed=123, noise="torch" if noise == "philox" else "philox")  # the state brings its stream
+    other = "torch" if noise == "philox" else ("philox" if NATIVE_PROBLEM is None else "torch")
+    fresh, q = _two_group_setup(dtype, seed=123, noise=other, fused_step=fused_step)  # the state brings its stream
     with torch.no_grad():
         for p, s in zip(q, saved):
             p.copy_(s)
@@ -220,24 +246,22 @@ def test_seed_determinism_and_exact_resume(dtype, noise):
     assert fresh.noise_stream == noise
 
 
-@pytest.mark.skipif(philox.verified_philox() is None, reason="no compiled philox fill here")
-def test_philox_is_the_default_where_compiled_and_a_saved_philox_stream_continues_without_it(monkeypatch):
-    opt, params = _two_group_setup(torch.float64)
-    assert opt.noise_stream == "philox"
+@native
+def test_philox_is_the_default_of_the_fused_step_and_a_philox_state_needs_the_kernels(monkeypatch):
+    opt, params = _two_group_setup(torch.float64, fused_step=None)
+    assert opt.fused and opt.noise_stream == "philox"
+    assert "noise_stream" in opt.state_dict()
     _steps(opt, params, 3)
-    state, saved = copy.deepcopy(opt.state_dict()), [p.detach().clone() for p in params]
-    _steps(opt, params, 4)
-    monkeypatch.setenv("TDLM_NATIVE", "0")  # no compiled kernels: normal_ is the default...
-    fresh, q = _two_group_setup(torch.float64)
-    assert fresh.noise_stream == "torch"
-    with torch.no_grad():
-        for p, s in zip(q, saved):
-            p.copy_(s)
-    with pytest.warns(RuntimeWarning, match="philox"):  # ...but a philox state continues, slowly
+    state = copy.deepcopy(opt.state_dict())
+    monkeypatch.setattr(fused, "problem", lambda: "no compiler here")  # as where the kernels do not build
+    fresh, _ = _two_group_setup(torch.float64, fused_step=None)
+    assert not fresh.fused and fresh.noise_stream == "torch"
+    with pytest.raises(ValueError, match="'philox' noise stream.*no compiler here"):
         fresh.load_state_dict(state)
-    _steps(fresh, q, 4)
-    assert fresh.noise_stream == "philox"
-    assert all(torch.equal(u, w) for u, w in zip(params, q))
+    with pytest.raises(ValueError, match="'philox' noise stream"):
+        _two_group_setup(torch.float64, noise="philox")
+    with pytest.raises(ValueError, match="fused=True.*no compiler here"):
+        _two_group_setup(torch.float64, fused_step=True)
 
 
 def test_load_state_dict_without_generator_is_rejected():
@@ -366,45 +390,3 @@ def test_paper_scheme_harmonic_position_variance():
     # relative sd ~0.15%; 2% is >10 sigma and well below the 8.6% effect.
     pot = _snapshots(opt, x, lambda y: k * y, 200, 10, 40, lambda y, v: k * y.square().mean())
     assert pot == pytest.approx(kt * dt * (2 - gamma) / (2 - w / (2 - gamma * dt / m)), rel=0.02)
-
-
-@pytest.mark.parametrize("fused_step", [False, None])
-def test_a_prepared_step_is_redone_whenever_groups_or_tensors_change(monkeypatch, fused_step):
-    """Steps that reuse their validated plan match steps that plan afresh, through every change
-    that a cached plan must notice (a stale one would update the old storage or use old values)."""
-
-    def run(cached: bool):
-        if not cached:
-            monkeypatch.setattr(LangevinOptimizer, "_step_key", lambda self: None)
-        torch.manual_seed(3)
-        a, b = (torch.nn.Parameter(t) for t in pack([torch.rand(30) * 2 - 1, torch.rand(4, 5) * 2 - 1]))
-        opt = LangevinOptimizer([a, b], dt=0.1, temperature=0.3, friction=1.0, bounds=(-1.0, 1.0),
-                                fused_step=fused_step)
-        a.grad, b.grad = pack([torch.empty_like(a), torch.empty_like(b)])  # one span, as the machine's forces
-
-        def steps(n, params=(a, b)):
-            for _ in range(n):
-                for p in params:  # gradients in place, as the machine's force buffers are
-                    if p.grad is None or p.grad.shape != p.shape:
-                        p.grad = torch.empty_like(p)
-                    torch.mul(p.detach(), 2.0, out=p.grad)
-                opt.step()
-
-        steps(3)
-        opt.param_groups[0]["dt"] = 0.05            # a scheduler changes a value
-        steps(2)
-        snapshot = copy.deepcopy(opt.state_dict())  # (same group values: only the velocities change)
-        a.data = a.data.clone()                     # new storage: a and b are no longer one span
-        steps(2)
-        opt.load_state_dict(snapshot)               # velocities replaced by the checkpoint's
-        steps(2)
-        b.grad = None                               # b frozen
-        steps(2, params=(a,))
-        b.data = b.data.reshape(5, 4).clone()
-        opt.resample_velocities()                   # new velocities of a new shape
-        steps(2)
-        monkeypatch.undo()
-        return [p.detach().clone() for p in (a, b)] + [opt.state[p]["velocity"].clone() for p in (a, b)]
-
-    for x, y in zip(run(cached=True), run(cached=False)):
-        assert torch.equal(x, y)

@@ -18,7 +18,7 @@ from scipy import integrate, stats
 
 from conftest import run_langevin as _run
 
-from tdlm_lightning.optim import LangevinOptimizer, reflect_
+from tdlm_lightning.md import LangevinOptimizer, reflect_
 
 
 @pytest.mark.parametrize(
@@ -147,12 +147,31 @@ BASE = dict(dt=0.1, temperature=1.0, friction=1.0)
         ({"scheme": "paper", "friction": 1.5, "dt": 1.0, "mass": 0.5}, "friction"),
         ({"init_velocity": "hot"}, "init_velocity"),
         ({"foreach": "yes"}, "foreach"),
+        ({"fused": 1}, "fused"),
+        ({"capturable": "no"}, "capturable"),
+        ({"noise": "mt19937"}, "noise"),
+        ({"fused": True, "foreach": True}, "foreach"),
+        ({"fused": True, "capturable": True}, "capturable"),
         ({"generator": 0}, "generator"),
     ],
 )
 def test_validation_errors_name_the_key(overrides, key):
     with pytest.raises(ValueError, match=key):
         LangevinOptimizer(_param(), **{**BASE, **overrides})
+
+
+def test_hyperparameters_changed_by_a_schedule_are_validated_at_the_next_step():
+    x = torch.nn.Parameter(torch.zeros(3))
+    opt = LangevinOptimizer([x], **BASE)
+    x.grad = torch.zeros_like(x)
+    opt.step()
+    for key, value in (("dt", -1.0), ("friction", float("nan")), ("mass", "1"), ("bounds", (2.0, 1.0)),
+                       ("scheme", "leapfrog")):
+        opt.param_groups[0][key] = value
+        with pytest.raises(ValueError, match=key):
+            opt.step()
+        opt.param_groups[0][key] = {**BASE, "mass": 1.0, "bounds": None, "scheme": "baoa"}[key]
+    opt.step()
 
 
 def test_validation_of_groups_params_and_walls():

@@ -8,9 +8,9 @@ import numpy as np
 import pytest
 import torch
 
-from tdlm_lightning import observables as obs
-from tdlm_lightning.feedforward import accuracy, forward
-from tdlm_lightning.hamiltonian import TdlmState
+from tdlm_lightning.physics import observables as obs
+from tdlm_lightning.physics.feedforward import accuracy, forward
+from tdlm_lightning.physics.hamiltonian import TdlmState
 
 N_S, N_R, M, N = 3, 4, 5, 6
 R = N_S * N_R

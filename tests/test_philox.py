@@ -1,126 +1,126 @@
-"""The counter-based noise stream: Philox's published answers, one stream on every path, Gaussian."""
+"""The counter-based noise stream: Philox's published answers, values that depend only on
+(key, counter, index), and Gaussian statistics."""
 
 from __future__ import annotations
 
 import math
-import subprocess
-from pathlib import Path
 
 import pytest
 import torch
 from scipy import stats
 
-from tdlm_lightning import native
-from tdlm_lightning.optim import philox
+from conftest import needs_native
+from tdlm_lightning.md import fused
+from tdlm_lightning.md.philox import PhiloxStream
 
-needs_kernel = pytest.mark.skipif(philox.verified_philox() is None, reason="no compiled philox fill here")
+pytestmark = needs_native
 
 
-@pytest.mark.parametrize("counter, key, expected", [
-    # Random123's known-answer vectors for philox4x32-10 (kat_vectors): counter words, key words, output.
-    ((0, 0, 0, 0), (0, 0), (0x6627E8D5, 0xE169C58D, 0xBC57AC4C, 0x9B00DBD8)),
-    ((0xFFFFFFFF,) * 4, (0xFFFFFFFF,) * 2, (0x408F276D, 0x41C83B0E, 0xA20BC7C6, 0x6D5451FD)),
-    ((0x243F6A88, 0x85A308D3, 0x13198A2E, 0x03707344), (0xA4093822, 0x299F31D0),
+@pytest.mark.parametrize("block, counter, key, expected", [
+    # Random123's known-answer vectors for philox4x32-10 (kat_vectors), counter words (c0, c1, c2, c3)
+    # written as block = c0 + 2^32 c1 and counter = c2 + 2^32 c3.
+    (0, 0, (0, 0), (0x6627E8D5, 0xE169C58D, 0xBC57AC4C, 0x9B00DBD8)),
+    (2**64 - 1, 2**64 - 1, (0xFFFFFFFF, 0xFFFFFFFF), (0x408F276D, 0x41C83B0E, 0xA20BC7C6, 0x6D5451FD)),
+    (0x85A308D3_243F6A88, 0x03707344_13198A2E, (0xA4093822, 0x299F31D0),
      (0xD16CFE09, 0x94FDCCEB, 0x5001E420, 0x24126EA1)),
 ])
-def test_philox_rounds_match_the_published_known_answers(counter, key, expected):
-    words = philox.philox_rounds([torch.tensor([w]) for w in counter], key)
-    assert tuple(int(w) for w in words) == expected
+def test_philox_matches_the_published_known_answers(block, counter, key, expected):
+    assert fused.philox_words(block, counter, key) == expected
 
 
-def test_a_value_block_is_philox_of_its_number_and_the_step():
-    blocks = torch.tensor([0, 1, 2**32 + 5, 2**62 + 3])
-    words = philox.philox_words(blocks, 2**35 + 9, (7, 8))
-    for i, block in enumerate(blocks.tolist()):
-        expected = philox.philox_rounds([torch.tensor([w]) for w in (block % 2**32, block >> 32, 9, 8)], (7, 8))
-        assert [int(w[i]) for w in words] == [int(w) for w in expected]
+def _values(n: int, first: int = 0, counter: int = 0, key=(1, 2), dtype=torch.float32, std: float = 1.0):
+    return fused.philox_normal_(torch.empty(n, dtype=dtype), first, counter, key, std)
 
 
-@needs_kernel
-@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
-def test_the_compiled_fill_and_the_torch_reference_give_the_same_bits(dtype):
-    kernel = philox.verified_philox()
-    for n, first, counter, std in ((100_003, 12_345, 2**33 + 1, 0.7), (4096 * 3 + 5, 2**40 + 3, 9, 1.0)):
-        out = torch.empty(n, dtype=dtype)
-        kernel(out, first, counter, (0xDEADBEEF, 42), std)
-        assert torch.equal(out, philox.philox_normal_reference(n, first, counter, (0xDEADBEEF, 42), dtype, std))
-
-
-@needs_kernel
-def test_any_chunking_of_a_step_gives_the_same_values():
-    n, key = 20_000, (5, 6)
-    whole = philox.fill_(torch.empty(n), 0, 3, key, 1.0)
-    cuts = [0, 1, 17, 64, 65, 999, 4096 + 64 * 7 + 3, 13_001, n]
-    pieces = [philox.fill_(torch.empty(b - a), a, 3, key, 1.0) for a, b in zip(cuts, cuts[1:])]
+def test_a_value_depends_only_on_key_counter_and_index():
+    n, key = 70_000, (5, 6)
+    whole = _values(n, 0, 3, key)
+    cuts = [0, 1, 17, 64, 65, 511, 999, 4096 + 64 * 7 + 3, 33_000, 65_536 + 5, n]
+    pieces = [_values(b - a, a, 3, key) for a, b in zip(cuts, cuts[1:])]
     assert torch.equal(torch.cat(pieces), whole)
+    far = 2**40 + 12_345  # starts far into a step, past 2^32 blocks
+    assert torch.equal(_values(300, far, 3, key)[100:], _values(200, far + 100, 3, key))
 
 
-def test_without_compiled_kernels_the_fill_gives_the_same_bits(monkeypatch):
-    native_out = philox.fill_(torch.empty(3000, dtype=torch.float64), 70, 2, (1, 2), 0.25)
-    monkeypatch.setenv("TDLM_NATIVE", "0")
-    assert philox.verified_philox() is None
-    assert torch.equal(philox.fill_(torch.empty(3000, dtype=torch.float64), 70, 2, (1, 2), 0.25), native_out)
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_the_step_makes_in_its_kernel_the_values_of_the_fill(dtype):
+    """With v = 0 and no force the step leaves v = its noise term: the stream's values from ``first`` on,
+    however the span is cut into calls (and into the kernel's blocks and chunks)."""
+    n, key, counter, std = 100_003, (0xDEADBEEF, 42), 2**33 + 1, 0.7
+    expected = _values(n, 1000, counter, key, dtype, std)
+    for cuts in ([0, n], [0, 1, 700, 40_000, n]):
+        v = torch.zeros(n, dtype=dtype)
+        for a, b in zip(cuts, cuts[1:]):
+            x, g = torch.zeros(b - a, dtype=dtype), torch.zeros(b - a, dtype=dtype)
+            fused.langevin_step_(x, v[a:b], g, scheme="paper", kick=-0.1, drift=0.1, damping=0.5,
+                                 philox=(*key, counter, 1000 + a), noise_std=std)
+        assert torch.equal(v, expected)
+    assert torch.equal(_values(n, 1000, counter, key, torch.float64), _values(n, 1000, counter, key).double())
 
 
-@needs_kernel
-@pytest.mark.parametrize("flags", [("-mno-avx512f",), ("-mno-avx512f", "-mno-avx2")], ids=["avx2", "no-avx"])
-def test_builds_for_other_instruction_sets_give_the_same_bits(flags, tmp_path):
-    import ctypes
-
-    compiler = native._compiler()
-    source = native.PACKAGE / philox.SOURCE
-    library = tmp_path / "philox.so"
-    done = subprocess.run([compiler, *native.FLAGS, *flags, "-o", str(library), str(source), "-lm"],
-                          capture_output=True, text=True, timeout=300)
-    assert done.returncode == 0, done.stderr
-    other = philox.PhiloxFill(native.Library(ctypes.CDLL(str(library)), Path(library)))
-    for n, first, counter in ((70_001, 33, 4), (129, 2**36 + 1, 2**32 + 5)):
-        a, b = torch.empty(n), torch.empty(n)
-        other(a, first, counter, (9, 10), 1.3)
-        philox.verified_philox()(b, first, counter, (9, 10), 1.3)
-        assert torch.equal(a, b)
+def test_other_counters_and_keys_give_other_values():
+    base = _values(4096, 0, 7, (11, 12))
+    for counter, key in ((8, (11, 12)), (7 + 2**32, (11, 12)), (7, (12, 12)), (7, (11, 13))):
+        other = _values(4096, 0, counter, key)
+        assert (other != base).float().mean() > 0.999  # ties only by chance, ~1 in 2^24 per value
+    assert not torch.equal(_values(64, 64), _values(64, 0))  # neighbouring groups differ too
 
 
-def test_the_build_key_covers_the_included_header():
-    texts = native._source_texts(native.PACKAGE / philox.SOURCE)
-    assert len(texts) == 2 and "Philox4x32-10" in texts[1]
+def test_the_stream_state_round_trips_and_rejects_what_is_not_one():
+    stream = PhiloxStream((3, 4), 17)
+    assert PhiloxStream.from_state(stream.state()) == stream
+    for bad in ({"kind": "torch"}, {"kind": "philox", "key": [1], "counter": 0}, [1, 2],
+                {"kind": "philox", "key": [2**32, 0], "counter": 0}):
+        with pytest.raises(ValueError, match="noise_stream"):
+            PhiloxStream.from_state(bad)
 
 
-N_STAT = 1 << 20
-Z_BOUND = 5.0
-"""Statistical bounds are 5 standard errors: a correct Gaussian stream fails one with p ~ 6e-7
-(the stream is fixed by its key, so a pass is reproducible, not lucky each run)."""
+N_STAT = 1 << 21
+Z = 5.0
+"""Statistical bounds are 5 standard errors: a correct Gaussian stream fails one with p ~ 6e-7.
+The stream is fixed by its key, so a pass is reproducible, not lucky on each run."""
 
 
 @pytest.fixture(scope="module")
 def draws() -> torch.Tensor:
-    return philox.philox_normal_reference(N_STAT, 0, 11, (2024, 12)).double()
+    return _values(N_STAT, 0, 11, (2024, 12)).double()
 
 
 def test_moments_are_those_of_a_unit_gaussian(draws):
+    # Standard errors of the sample moments of a unit Gaussian: sqrt(Var(z^k) / n), with
+    # Var z = 1, Var z^2 = 2, Var z^3 = 15, Var z^4 = 96.
     n = draws.numel()
-    assert abs(draws.mean()) < Z_BOUND / math.sqrt(n)
-    assert abs(draws.var() - 1) < Z_BOUND * math.sqrt(2 / n)
-    assert abs((draws**3).mean()) < Z_BOUND * math.sqrt(15 / n)
-    assert abs((draws**4).mean() - 3) < Z_BOUND * math.sqrt(96 / n)
+    assert abs(draws.mean()) < Z / math.sqrt(n)
+    assert abs(draws.var() - 1) < Z * math.sqrt(2 / n)
+    assert abs((draws**3).mean()) < Z * math.sqrt(15 / n)
+    assert abs((draws**4).mean() - 3) < Z * math.sqrt(96 / n)
 
 
-def test_the_distribution_passes_kolmogorov_smirnov(draws):
-    # Kolmogorov's limit law: P(sqrt(n) D > 1.95) = 0.001; the polynomials' error (< 1e-7) is far below 1/sqrt(n).
-    assert stats.kstest(draws.numpy(), "norm").statistic < 1.95 / math.sqrt(draws.numel())
-    tail = (draws.abs() > 3).double().mean()  # P(|z| > 3) = 0.0026998
-    assert abs(tail - 0.0026998) < Z_BOUND * math.sqrt(0.0027 / draws.numel())
+def test_the_distribution_and_its_tails_are_gaussian(draws):
+    n = draws.numel()
+    # Kolmogorov's limit law: P(sqrt(n) D > 1.95) = 0.001. The polynomials' error (< 1e-7) and the
+    # 2^-24 grid of u are far below 1/sqrt(n) = 7e-4.
+    assert stats.kstest(draws.numpy(), "norm").statistic < 1.95 / math.sqrt(n)
+    # Tail fractions against the binomial standard error sqrt(p / n) (p << 1): the far tail is
+    # where a Box-Muller with a poor logarithm near u = 0 (or too few bits of u) goes wrong.
+    for threshold in (2.0, 3.0, 4.0, 4.5):
+        p = math.erfc(threshold / math.sqrt(2))
+        observed = (draws.abs() > threshold).double().mean().item()
+        assert abs(observed - p) < Z * math.sqrt(p / n), threshold
+    # u = ((a >> 8) + 1) 2^-24 >= 2^-24 caps |z| at sqrt(-2 ln 2^-24) = 5.77.
+    assert draws.abs().max() <= math.sqrt(-2 * math.log(2.0**-24)) + 1e-6
 
 
-def test_neighbours_box_muller_partners_and_successive_steps_are_uncorrelated(draws):
-    bound = Z_BOUND / math.sqrt(draws.numel())
+def test_pairs_neighbours_steps_and_keys_are_uncorrelated(draws):
+    # Sample correlations of independent series have standard error 1/sqrt(n).
+    bound = Z / math.sqrt(draws.numel())
     groups = draws.view(-1, 4, 16)
     partners = (groups[:, 0].reshape(-1), groups[:, 1].reshape(-1))  # z0, z1 of one Box-Muller pair
-    assert abs(torch.corrcoef(torch.stack(partners))[0, 1]) < 2 * bound
+    assert abs(torch.corrcoef(torch.stack(partners))[0, 1]) < 2 * bound  # half as many pairs
     angle = torch.atan2(partners[1], partners[0])  # a pair's angle is uniform
-    assert stats.kstest(((angle + math.pi) / (2 * math.pi)).numpy(), "uniform").statistic < 1.95 / math.sqrt(angle.numel())
+    assert stats.kstest(((angle + math.pi) / (2 * math.pi)).numpy(), "uniform").statistic < 1.95 / math.sqrt(
+        angle.numel())
     assert abs(torch.corrcoef(torch.stack((draws[:-1], draws[1:])))[0, 1]) < bound
-    next_step = philox.philox_normal_reference(N_STAT, 0, 12, (2024, 12)).double()
-    assert abs(torch.corrcoef(torch.stack((draws, next_step)))[0, 1]) < bound
-    other_key = philox.philox_normal_reference(N_STAT, 0, 11, (2025, 12)).double()
-    assert abs(torch.corrcoef(torch.stack((draws, other_key)))[0, 1]) < bound
+    for counter, key in ((12, (2024, 12)), (11, (2025, 12))):
+        other = _values(N_STAT, 0, counter, key).double()
+        assert abs(torch.corrcoef(torch.stack((draws, other)))[0, 1]) < bound

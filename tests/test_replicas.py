@@ -9,9 +9,9 @@ import pandas as pd
 import pytest
 import torch
 
-from tdlm_lightning.callbacks.correlations import CorrelationMonitor
-from tdlm_lightning.callbacks.replicas import ReplicaSpawner
-from tdlm_lightning.observables import cross_sample_pairs, within_sample_pairs
+from tdlm_lightning.lightning.callbacks.correlations import CorrelationMonitor
+from tdlm_lightning.lightning.callbacks.replicas import ReplicaSpawner
+from tdlm_lightning.physics.observables import cross_sample_pairs, within_sample_pairs
 from tdlm_lightning.run import build_run, execute
 
 N_SAMPLES, N_REPLICAS = 3, 4
@@ -40,7 +40,8 @@ def spawned_run(tmp_path_factory):
 
     callbacks = run.trainer.callbacks
     index = next(i for i, c in enumerate(callbacks) if isinstance(c, ReplicaSpawner))
-    callbacks[index] = Probe(N_REPLICAS, 0.2)
+    assert callbacks[index].t_w_step == 20  # t_w = 0.2 at dt = 0.01, converted by the config
+    callbacks[index] = Probe(N_REPLICAS, callbacks[index].t_w_step)
     execute(run)
     return run, run_dir, pd.read_csv(run_dir / "metrics.csv"), optimizer_before
 

@@ -1,6 +1,9 @@
-"""Kill a real run (SIGKILL, via TDLM_FAULT) and resume it: it must end bit for bit identical.
+"""Kill a real run (SIGKILL) or make one of its writes fail, and resume it: it must end bit for
+bit identical.
 
-Each run is a subprocess of `python train.py`, exactly as a user or SLURM would start it.
+Each run is a subprocess of `python train.py`, exactly as a user or SLURM would start it; a run
+to be killed is a subprocess of `killed_run.py`, which kills itself at a chosen MD step. Failed
+writes are injected in this process with monkeypatch.
 """
 
 from __future__ import annotations
@@ -15,6 +18,9 @@ import pandas as pd
 import pytest
 import torch
 
+from conftest import compose
+from tdlm_lightning.run import build_run, execute
+
 ROOT = Path(__file__).resolve().parents[1]
 # t_w = 0.5 is MD step 50 of 150; checkpoints every 13 steps, so kills fall between them.
 ARGS = ["data.n_train=20", "data.n_test=20", "machine.width=4", "machine.depth=4", "replicas.n_samples=2",
@@ -22,10 +28,30 @@ ARGS = ["data.n_train=20", "data.n_test=20", "machine.width=4", "machine.depth=4
         "checkpoint.every_steps=13", "trainer.enable_progress_bar=false", "logger.tensorboard=false"]
 
 
-def train(run_dir: Path, *extra: str, fault: str | None = None) -> subprocess.CompletedProcess:
-    env = {**os.environ, "TDLM_FAULT": fault or ""}
-    return subprocess.run([sys.executable, str(ROOT / "train.py"), *ARGS, *extra, f"hydra.run.dir={run_dir}"],
-                          cwd=run_dir.parent, env=env, capture_output=True, text=True, timeout=300)
+def train(run_dir: Path, *extra: str, kill_at_step: int | None = None) -> subprocess.CompletedProcess:
+    """`python train.py` in a subprocess, or `killed_run.py`, which dies at MD step `kill_at_step`."""
+    if kill_at_step is None:
+        command = [str(ROOT / "train.py"), *ARGS, *extra, f"hydra.run.dir={run_dir}"]
+    else:
+        command = [str(ROOT / "tests" / "killed_run.py"), str(run_dir), str(kill_at_step), *ARGS, *extra]
+    return subprocess.run([sys.executable, *command], cwd=run_dir.parent, capture_output=True, text=True, timeout=300)
+
+
+def fail_replace(monkeypatch: pytest.MonkeyPatch, name: str, nth: int) -> None:
+    """Make the nth atomic replacement of a file called `name` fail halfway: the new content is
+    cut to half its length, then the rename raises, as on a full disk or a lost mount."""
+    real, seen = os.replace, 0
+
+    def replace(src, dst, *args, **kwargs):
+        nonlocal seen
+        if Path(dst).name == name:
+            seen += 1
+            if seen == nth:
+                os.truncate(src, os.path.getsize(src) // 2)
+                raise OSError(f"injected failure of write {nth} of {name}")
+        return real(src, dst, *args, **kwargs)
+
+    monkeypatch.setattr(os, "replace", replace)
 
 
 def assert_same_run(a: Path, b: Path) -> None:
@@ -67,7 +93,7 @@ def test_killed_and_resumed_run_is_bit_identical(reference, tmp_path, dtype, kil
     ref = reference(dtype)
     run_dir = tmp_path / "run"
     for step in kills:
-        killed = train(run_dir, f"machine.dtype={dtype}", "ckpt_path=last", fault=f"step:{step}")
+        killed = train(run_dir, f"machine.dtype={dtype}", "ckpt_path=last", kill_at_step=step)
         assert killed.returncode == -9, killed.stderr[-2000:]
         saved = torch.load(run_dir / "checkpoints" / "last.ckpt", weights_only=False)["tdlm"]["md_step"]
         assert saved == (step // 13) * 13  # the last periodic checkpoint before the kill
@@ -76,17 +102,25 @@ def test_killed_and_resumed_run_is_bit_identical(reference, tmp_path, dtype, kil
     assert_same_run(ref, run_dir)
 
 
-def test_kill_during_a_write_leaves_the_previous_version_and_resume_completes(reference, tmp_path):
+def test_a_failed_write_keeps_the_previous_version_and_resume_completes(reference, tmp_path, monkeypatch):
     ref = reference("float32")
     run_dir = tmp_path / "run"
-    killed = train(run_dir, "ckpt_path=last", fault="write:metrics.csv:25")
-    assert killed.returncode == -9
+    with monkeypatch.context() as patch:
+        fail_replace(patch, "metrics.csv", 25)
+        with pytest.raises(OSError, match="injected failure of write 25 of metrics.csv"):
+            execute(build_run(compose(ARGS + ["ckpt_path=last"]), run_dir))
     frame = pd.read_csv(run_dir / "metrics.csv")  # the 24th complete version, readable
     reference_rows = pd.read_csv(ref / "metrics.csv")
+    assert len(frame) < len(reference_rows)
     pd.testing.assert_frame_equal(frame, reference_rows.iloc[: len(frame)])
-    killed = train(run_dir, "ckpt_path=last", fault="write:last.ckpt:2")
-    assert killed.returncode == -9
-    assert torch.load(run_dir / "checkpoints" / "last.ckpt", weights_only=False)["tdlm"]["md_step"] > 0
+    checkpoint = run_dir / "checkpoints" / "last.ckpt"
+    before = checkpoint.read_bytes()
+    with monkeypatch.context() as patch:
+        fail_replace(patch, "last.ckpt", 1)
+        with pytest.raises(OSError, match="injected failure of write 1 of last.ckpt"):
+            execute(build_run(compose(ARGS + ["ckpt_path=last"]), run_dir))
+    assert checkpoint.read_bytes() == before  # the checkpoint resumed from, intact
+    assert not [p.name for p in run_dir.rglob("*.tmp")]  # no half-written file left behind
     resumed = train(run_dir, "ckpt_path=last")
     assert resumed.returncode == 0, resumed.stderr[-2000:]
     assert_same_run(ref, run_dir)

@@ -2,13 +2,15 @@
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pandas as pd
 import pytest
 import torch
 
 from tdlm_lightning.run import build_run, execute
-from tdlm_lightning.schedule import log_spaced_steps
+from tdlm_lightning.md.clock import log_spaced_steps
 
 
 def run_tiny(cfg, tmp_path, name="run"):
@@ -46,3 +48,13 @@ def test_energy_falls_and_stays_finite(tiny_config, tmp_path):
     assert np.isfinite(ratio).all() and ratio[-1] < 0.9
     for name in ("test_accuracy_sign", "test_accuracy_tanh", "train_accuracy_sign", "train_accuracy_tanh"):
         assert 0.0 <= summary[f"{name}_final"] <= 1.0
+
+
+def test_run_json_records_the_backend_that_ran(tiny_config, tmp_path):
+    run, _, _ = run_tiny(tiny_config("t_max=0.1", "machine.backend=torch"), tmp_path)
+    assert run.machine.hparams.backend == "torch"
+    info = json.loads((tmp_path / "run" / "run.json").read_text())
+    choice = run.machine.backend_choice
+    assert (info["backend"], info["backend_reason"]) == (choice.name, choice.reason)
+    assert info["backend"] in ("torch", "native") and info["backend_reason"]
+    assert info["config"]["machine"]["backend"] == "torch"

@@ -19,6 +19,7 @@ import pandas as pd
 
 from tdlm_lightning.analysis import sweep_plots as sp
 from tdlm_lightning.analysis.sweep import FINISHED, gather, load_overlaps, load_sweep
+from tdlm_lightning.io.run_dir import LAYERS, METRICS, RELAXATION
 
 SERIES_KEYS = ("ln_alpha", "L", "T", "t_w")
 KEY_NAMES = {"ln_alpha": "ln alpha", "L": "depth L", "T": "temperature T", "t_w": "waiting time t_w"}
@@ -78,9 +79,9 @@ def _sweep_figures(report: Report, sweep_dir: Path, finished: pd.DataFrame, ids:
     key = varied[0] if len(varied) == 1 else None
     grid_reason = f"the sweep varies {len(varied)} of {', '.join(SERIES_KEYS)} ({', '.join(varied)}); " \
                   "these figures need exactly one" if len(varied) > 1 else None
-    metrics = gather(sweep_dir, finished, "metrics.csv")
-    layers = gather(sweep_dir, finished, "layers.csv")
-    taus = gather(sweep_dir, finished, "relaxation.csv")
+    metrics = gather(sweep_dir, finished, METRICS)
+    layers = gather(sweep_dir, finished, LAYERS)
+    taus = gather(sweep_dir, finished, RELAXATION)
 
     def used(frame: pd.DataFrame) -> list[str]:
         return [ids[r] for r in dict.fromkeys(frame.run)]

@@ -16,7 +16,7 @@ from matplotlib.image import AxesImage
 from scipy.cluster import hierarchy
 from scipy.spatial.distance import squareform
 
-from tdlm_lightning.observables import cross_sample_pairs, within_sample_pairs
+from tdlm_lightning.physics.observables import cross_sample_pairs, within_sample_pairs
 
 # Q_ab <= sqrt(Q_aa Q_bb) < 1 for variables in (-1, 1), so d_ab = 1 - Q_ab >= 0 exactly; only
 # rounding (Q computed in float32 for two replicas that are still identical, e.g. right after the

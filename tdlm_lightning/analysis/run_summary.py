@@ -16,10 +16,8 @@ import pandas as pd
 
 from tdlm_lightning.analysis.phases import classify_layers, solid_depth
 from tdlm_lightning.analysis.relaxation import normalised, relaxation_times
-from tdlm_lightning.atomic import atomic_write_csv
-
-RELAXATION_FILE = "relaxation.csv"
-LAYERS_FILE = "layers.csv"
+from tdlm_lightning.io.atomic import atomic_write_csv
+from tdlm_lightning.io.run_dir import RunDir
 
 
 def final_values(frame: pd.DataFrame, quantity: str, t_w: float | None = None) -> pd.DataFrame:
@@ -68,8 +66,9 @@ def summarize_run(frame: pd.DataFrame, depth: int, spawn_t_w: float | None, run_
         xi_s, xi_l = solid_depth(dict(zip(profile.layer, profile.q_star)))
         summary.update(xi_s=xi_s, xi_l=xi_l, q_star=dict(zip(map(int, profile.layer), map(float, profile.q_star))))
     if run_dir is not None:
-        atomic_write_csv(Path(run_dir) / RELAXATION_FILE, taus)
+        files = RunDir(run_dir)
+        atomic_write_csv(files.relaxation, taus)
         if not profile.empty:
-            atomic_write_csv(Path(run_dir) / LAYERS_FILE, profile)
+            atomic_write_csv(files.layers, profile)
     summary["relaxation"] = taus.to_dict(orient="records")
     return summary

@@ -23,11 +23,8 @@ import numpy as np
 import pandas as pd
 import yaml
 
-from tdlm_lightning.callbacks.correlations import OVERLAPS_FILE
-from tdlm_lightning.run import RUN_INFO_FILE
+from tdlm_lightning.io.run_dir import HYDRA_OVERRIDES, RUN_INFO, RunDir
 
-OVERRIDES_FILE = Path(".hydra") / "overrides.yaml"
-HYDRA_CONFIG_FILE = Path(".hydra") / "config.yaml"
 FINISHED, UNFINISHED, NOT_STARTED = "finished", "unfinished", "not_started"
 
 # Summary entries copied into the run table (absent ones become NaN).
@@ -45,7 +42,7 @@ def find_runs(sweep_dir: str | os.PathLike) -> list[Path]:
     for folder, subdirs, files in os.walk(root):
         subdirs[:] = sorted(d for d in subdirs if not d.startswith("."))
         here = Path(folder)
-        if RUN_INFO_FILE in files or (here / OVERRIDES_FILE).is_file():
+        if RUN_INFO in files or RunDir(here).hydra_overrides.is_file():
             found.append(here)
     return sorted(found, key=lambda p: [int(s) if s.isdigit() else s for s in re.split(r"(\d+)", str(p))])
 
@@ -60,13 +57,14 @@ def _get(config: dict[str, Any], dotted: str) -> Any:
 
 
 def _read_run(path: Path, root: Path) -> dict[str, Any]:
-    overrides = yaml.safe_load((path / OVERRIDES_FILE).read_text()) if (path / OVERRIDES_FILE).is_file() else []
-    info = json.loads((path / RUN_INFO_FILE).read_text()) if (path / RUN_INFO_FILE).is_file() else None
+    files = RunDir(path)
+    overrides = yaml.safe_load(files.hydra_overrides.read_text()) if files.hydra_overrides.is_file() else []
+    info = json.loads(files.run_info.read_text()) if files.run_info.is_file() else None
     if info is not None:
         config, summary = info["config"], info.get("summary")
         status = FINISHED if summary is not None else UNFINISHED
     else:  # the composed (unresolved) config of a job that never wrote run.json
-        config = yaml.safe_load((path / HYDRA_CONFIG_FILE).read_text()) if (path / HYDRA_CONFIG_FILE).is_file() else {}
+        config = yaml.safe_load(files.hydra_config.read_text()) if files.hydra_config.is_file() else {}
         summary, status = None, NOT_STARTED
     m, n = _get(config, "data.n_train"), _get(config, "machine.width")
     if info is not None:  # N or M as resolved from alpha / ln_alpha by the run itself
@@ -108,7 +106,7 @@ def load_sweep(sweep_dir: str | os.PathLike) -> pd.DataFrame:
     root = Path(sweep_dir)
     runs = find_runs(root)
     if not runs:
-        raise ValueError(f"sweep_dir {str(root)!r} holds no run (no {RUN_INFO_FILE} or {OVERRIDES_FILE} below it)")
+        raise ValueError(f"sweep_dir {str(root)!r} holds no run (no {RUN_INFO} or {HYDRA_OVERRIDES} below it)")
     return pd.DataFrame([_read_run(p, root) for p in runs])
 
 
@@ -132,8 +130,8 @@ def gather(sweep_dir: str | os.PathLike, runs: pd.DataFrame, filename: str) -> p
 
 
 def load_overlaps(run_dir: str | os.PathLike) -> dict[str, np.ndarray] | None:
-    """The arrays of a run's overlaps.npz (layout: tdlm_lightning.callbacks.correlations), or None."""
-    path = Path(run_dir) / OVERLAPS_FILE
+    """The arrays of a run's overlaps.npz (layout: tdlm_lightning.lightning.callbacks.correlations), or None."""
+    path = RunDir(run_dir).overlaps
     if not path.is_file():
         return None
     with np.load(path) as data:

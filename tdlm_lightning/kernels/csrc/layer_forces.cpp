@@ -1,0 +1,224 @@
+// The TDLM's energies E_l and forces for every layer once layer 1's fields are known, one
+// replica per task of torch's thread pool.
+//
+// For one layer, with x = S_{l-1} [n_in, M], y = S_l [n_out, M] (S_L = the labels), h = J x,
+// th = tanh(h), r = y - th and E = ||r||:
+//     dE/dS_l = g = r / E,   d = g (th^2 - 1),   dE/dJ_l = d x^T,   dE/dS_{l-1} += J^T d,
+// with g = 0 where E = 0 (a satisfied layer exerts no force). The spins are neuron-major, so
+// every loop runs along the images, V at a time, and vectorises for any width N. Within a
+// replica the layers go in order 1..L, so layer l's down-term J^T d adds onto the g_{l-1}
+// already in dE/dS_{l-1}. Every sum is taken in a fixed order (lanes of V images, then the
+// lanes in order), so a result depends neither on the thread count nor on the CPU.
+#include <ATen/Dispatch.h>
+#include <ATen/Parallel.h>
+#include <ATen/core/Tensor.h>
+#include <torch/library.h>
+
+#include <cmath>
+
+#include "tanh.h"
+
+namespace tdlm {
+namespace {
+
+constexpr int64_t V = 8;       // images per register block, and partial sums per reduction
+constexpr int64_t B = 5;       // neurons per register block
+
+// acc[t] += a[j + t] * b[j + t] over j = 0, V, ... < n (a fixed order for every n).
+template <typename T, typename Acc>
+inline void lane_dot(const T* a, const T* b, int64_t n, Acc* acc) {
+  int64_t j = 0;
+  for (; j + V <= n; j += V) {
+#pragma omp simd
+    for (int64_t t = 0; t < V; t++) acc[t] += static_cast<Acc>(a[j + t]) * static_cast<Acc>(b[j + t]);
+  }
+  for (int64_t t = 0; j + t < n; t++) acc[t] += static_cast<Acc>(a[j + t]) * static_cast<Acc>(b[j + t]);
+}
+
+template <typename Acc>
+inline Acc lanes_total(const Acc* acc) {
+  Acc total = 0;
+  for (int64_t t = 0; t < V; t++) total += acc[t];
+  return total;
+}
+
+// acc[i][t] = sum_k A[(i0 + i) * a_row + k * a_col] src[k * M + mu + t], k in order, for the
+// nb <= B rows from i0 and the n <= V images from mu: J x (a_row = n_in, a_col = 1) and J^T d
+// (a_row = 1, a_col = n_in). A full block (Full: nb = B and n = V) has constant loop bounds, so
+// its B x V sums stay in vector registers.
+template <typename T, bool Full>
+inline void block_products(const T* A, int64_t a_row, int64_t a_col, const T* src, int64_t M, int64_t n_k,
+                           int64_t i0, int64_t nb, int64_t mu, int64_t n, T (&acc)[B][V]) {
+  const int64_t rows = Full ? B : nb, len = Full ? V : n;
+  for (int64_t i = 0; i < B; i++)
+    for (int64_t t = 0; t < V; t++) acc[i][t] = T(0);
+  for (int64_t k = 0; k < n_k; k++) {
+    const T* s = src + k * M + mu;
+    for (int64_t i = 0; i < rows; i++) {
+      const T w = A[(i0 + i) * a_row + k * a_col];
+#pragma omp simd
+      for (int64_t t = 0; t < len; t++) acc[i][t] = std::fma(w, s[t], acc[i][t]);
+    }
+  }
+}
+
+// Pass 1: th = tanh(J x) (or of the fields already in th) and r = y - th; returns E = ||r||.
+// The fields go block by block into th, then tanh and r run as one flat loop (inside a
+// block's short rows the compiler does not vectorise the tanh).
+template <typename T, bool FromFields>
+double forward_layer(const T* J, const T* x, const T* __restrict y, T* __restrict th, T* __restrict res, int64_t M,
+                     int64_t n_in, int64_t n_out) {
+  if (!FromFields) {
+    T h[B][V];
+    for (int64_t mu = 0; mu < M; mu += V) {
+      const int64_t n = std::min(V, M - mu);
+      for (int64_t o0 = 0; o0 < n_out; o0 += B) {
+        const int64_t nb = std::min(B, n_out - o0);
+        if (nb == B && n == V) {
+          block_products<T, true>(J, n_in, 1, x, M, n_in, o0, nb, mu, n, h);
+        } else {
+          block_products<T, false>(J, n_in, 1, x, M, n_in, o0, nb, mu, n, h);
+        }
+        for (int64_t i = 0; i < nb; i++)
+          for (int64_t t = 0; t < n; t++) th[(o0 + i) * M + mu + t] = h[i][t];
+      }
+    }
+  }
+  const T cap = tanh_cap<T>();
+#pragma omp simd
+  for (int64_t i = 0; i < n_out * M; i++) {
+    const T value = tanh_ieee(th[i], cap);
+    th[i] = value;
+    res[i] = y[i] - value;
+  }
+  double sq[V] = {0};
+  lane_dot<T, double>(res, res, n_out * M, sq);
+  return std::sqrt(lanes_total(sq));
+}
+
+// 1/E, and 0 where E = 0 or 1/E overflows (no NaN from a satisfied layer).
+template <typename T>
+inline T inverse_norm(double E) {
+  const T inv = T(1) / static_cast<T>(E);
+  return std::isfinite(inv) ? inv : T(0);
+}
+
+// Pass 2: g = r / E in res, d = g (th^2 - 1) in th; with x, grad_J = d x^T and grad_x += J^T d.
+template <typename T>
+void backward_layer(const T* J, const T* x, T* th, T* res, T* grad_J, T* grad_x, int64_t M, int64_t n_in,
+                    int64_t n_out, double E) {
+  const T inv = inverse_norm<T>(E);
+  for (int64_t i = 0; i < n_out * M; i++) {
+    const T g = res[i] * inv;
+    const T t = th[i];
+    res[i] = g;
+    th[i] = g * (t * t - T(1));
+  }
+  if (x == nullptr) return;
+  for (int64_t o = 0; o < n_out; o++) {
+    for (int64_t k = 0; k < n_in; k++) {
+      T acc[V] = {0};
+      lane_dot<T, T>(th + o * M, x + k * M, M, acc);
+      grad_J[o * n_in + k] = lanes_total(acc);
+    }
+  }
+  T down[B][V];
+  for (int64_t mu = 0; mu < M; mu += V) {
+    const int64_t n = std::min(V, M - mu);
+    for (int64_t k0 = 0; k0 < n_in; k0 += B) {
+      const int64_t nb = std::min(B, n_in - k0);
+      if (nb == B && n == V) {
+        block_products<T, true>(J, 1, n_in, th, M, n_out, k0, nb, mu, n, down);
+      } else {
+        block_products<T, false>(J, 1, n_in, th, M, n_out, k0, nb, mu, n, down);
+      }
+      for (int64_t i = 0; i < nb; i++)
+        for (int64_t t = 0; t < n; t++) grad_x[(k0 + i) * M + mu + t] += down[i][t];
+    }
+  }
+}
+
+template <typename T>
+void replica_forces(const at::Tensor& S, const at::Tensor& J_mid, const at::Tensor& J_out, const at::Tensor& labels_t,
+                    const at::Tensor& fields, const at::Tensor& grad_S, const at::Tensor& grad_J_mid,
+                    const at::Tensor& grad_J_out, const at::Tensor& scratch, const at::Tensor& energies,
+                    bool need_forces, int64_t r) {
+  const int64_t n_hidden = S.size(0), R = S.size(1), N = S.size(2), M = S.size(3), N_L = J_out.size(1);
+  const int64_t layer = N * M;  // one layer of one replica
+  const T* s = S.data_ptr<T>() + r * layer;
+  T* gs = grad_S.data_ptr<T>() + r * layer;
+  T* h1 = fields.data_ptr<T>() + r * layer;
+  const int64_t rows = std::max(N, N_L);  // the tanh buffer holds any layer's fields
+  T* th = scratch.data_ptr<T>() + r * (rows + N_L) * M;
+  T* last_res = th + rows * M;
+  T* E = energies.data_ptr<T>();
+  const int64_t stride = R * layer;  // from one layer to the next, same replica
+  // Layer 1, from its fields: tanh in place, d_1 left there for dE/dJ_1.
+  double norm = forward_layer<T, true>(nullptr, nullptr, s, h1, gs, M, 0, N);
+  E[r] = static_cast<T>(norm);
+  if (need_forces) backward_layer<T>(nullptr, nullptr, h1, gs, nullptr, nullptr, M, 0, N, norm);
+  // Layers 2..L.
+  for (int64_t l = 2; l <= n_hidden + 1; l++) {
+    const bool top = l == n_hidden + 1;
+    const int64_t n_out = top ? N_L : N;
+    const T* J = top ? J_out.data_ptr<T>() + r * N_L * N : J_mid.data_ptr<T>() + ((l - 2) * R + r) * N * N;
+    const T* x = s + (l - 2) * stride;
+    const T* y = top ? labels_t.data_ptr<T>() : s + (l - 1) * stride;
+    T* res = top ? last_res : gs + (l - 1) * stride;
+    norm = forward_layer<T, false>(J, x, y, th, res, M, N, n_out);
+    E[(l - 1) * R + r] = static_cast<T>(norm);
+    if (need_forces) {
+      T* grad_J = top ? grad_J_out.data_ptr<T>() + r * N_L * N : grad_J_mid.data_ptr<T>() + ((l - 2) * R + r) * N * N;
+      backward_layer<T>(J, x, th, res, grad_J, gs + (l - 2) * stride, M, N, n_out, norm);
+    }
+  }
+}
+
+void check_same(const at::Tensor& t, const at::Tensor& like, const char* name) {
+  TORCH_CHECK(t.is_contiguous(), "layer_forces: ", name, " must be contiguous");
+  TORCH_CHECK(t.scalar_type() == like.scalar_type(), "layer_forces: ", name, " has dtype ", t.scalar_type(),
+              ", expected ", like.scalar_type());
+  TORCH_CHECK(t.device().is_cpu(), "layer_forces: ", name, " must be on the CPU");
+}
+
+void layer_forces(const at::Tensor& S, const at::Tensor& J_mid, const at::Tensor& J_out, const at::Tensor& labels_t,
+                  const at::Tensor& fields, const at::Tensor& grad_S, const at::Tensor& grad_J_mid,
+                  const at::Tensor& grad_J_out, const at::Tensor& scratch, const at::Tensor& energies,
+                  bool need_forces) {
+  TORCH_CHECK(S.dim() == 4, "layer_forces: S must be [L-1, R, N, M]");
+  const int64_t n_hidden = S.size(0), R = S.size(1), N = S.size(2), M = S.size(3), N_L = J_out.size(1);
+  const std::pair<const at::Tensor*, const char*> all[] = {
+      {&S, "S"}, {&J_mid, "J_mid"}, {&J_out, "J_out"}, {&labels_t, "labels_t"}, {&fields, "fields"},
+      {&grad_S, "grad_S"}, {&grad_J_mid, "grad_J_mid"}, {&grad_J_out, "grad_J_out"}, {&scratch, "scratch"},
+      {&energies, "energies"}};
+  for (const auto& [t, name] : all) check_same(*t, S, name);
+  TORCH_CHECK(J_mid.numel() == (n_hidden - 1) * R * N * N, "layer_forces: J_mid must be [L-2, R, N, N]");
+  TORCH_CHECK(J_out.numel() == R * N_L * N, "layer_forces: J_out must be [R, N_L, N]");
+  TORCH_CHECK(labels_t.numel() == N_L * M, "layer_forces: labels_t must be [N_L, M]");
+  TORCH_CHECK(fields.numel() == R * N * M, "layer_forces: fields must be [R, N, M]");
+  TORCH_CHECK(grad_S.numel() == S.numel() && grad_J_mid.numel() == J_mid.numel() &&
+                  grad_J_out.numel() == J_out.numel(),
+              "layer_forces: every gradient must have its variable's shape");
+  TORCH_CHECK(scratch.numel() >= R * (std::max(N, N_L) + N_L) * M,
+              "layer_forces: scratch must hold [R, max(N, N_L) + N_L, M]");
+  TORCH_CHECK(energies.numel() == (n_hidden + 1) * R, "layer_forces: energies must be [L, R]");
+  AT_DISPATCH_FLOATING_TYPES(S.scalar_type(), "layer_forces", [&] {
+    at::parallel_for(0, R, 1, [&](int64_t begin, int64_t end) {
+      for (int64_t r = begin; r < end; r++) {
+        replica_forces<scalar_t>(S, J_mid, J_out, labels_t, fields, grad_S, grad_J_mid, grad_J_out, scratch,
+                                 energies, need_forces, r);
+      }
+    });
+  });
+}
+
+}  // namespace
+
+TORCH_LIBRARY_FRAGMENT(tdlm, m) {
+  m.def("layer_forces(Tensor S, Tensor J_mid, Tensor J_out, Tensor labels_t, Tensor(a!) fields, Tensor(b!) grad_S, "
+        "Tensor(c!) grad_J_mid, Tensor(d!) grad_J_out, Tensor(e!) scratch, Tensor(f!) energies, bool need_forces) -> ()");
+}
+
+TORCH_LIBRARY_IMPL(tdlm, CPU, m) { m.impl("layer_forces", &layer_forces); }
+
+}  // namespace tdlm

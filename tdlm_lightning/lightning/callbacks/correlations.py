@@ -1,0 +1,154 @@
+"""The correlation functions of Appendix E on a log-spaced clock after each waiting time.
+
+For every reference waiting time (the spawn's `t_w` and any extra `t_w_auto`) a snapshot of S_l
+and J_l is taken at t_w (memory O(state) each, never O(trajectory)), and the auto-correlations
+c_l(t, t_w), C_l(t, t_w) are measured at t_w + t for t on a log grid up to t* = t_max - t_w.
+After the replica spawn the replica correlations q_l, Q_l (pairs a < b within a sample) and the
+overlaps of the sign test network's internal representations on the test images (`q_test`,
+Fig. 3d) are measured on the spawn's grid, and the full (N_s N_r)^2 overlap matrices of every
+layer are kept at the configured times and written to `overlaps.npz`:
+
+    t [K], step [K]            time since the spawn's t_w and absolute MD step of each matrix
+    sample_of_replica [R]      sample index of every replica (replica-major by sample)
+    q [K, L-1, R, R]           q_l^{ab}, hidden layers l = 1..L-1
+    Q [K, L, R, R]             Q_l^{ab}, layers l = 1..L
+    q_test [K, L-1, R, R]      overlaps of the sign network's hidden spins on the test images
+    t_w, n_samples, n_replicas scalars
+"""
+
+from __future__ import annotations
+
+import io
+from collections.abc import Mapping, Sequence
+from typing import Any
+
+import lightning as L
+import numpy as np
+import torch
+from torch import Tensor
+
+from tdlm_lightning.io.atomic import atomic_write
+from tdlm_lightning.lightning.callbacks.clocked import ClockedObserver
+from tdlm_lightning.lightning.callbacks.recorder import RunRecorder, elapsed
+from tdlm_lightning.md.clock import EventClock, log_spaced_steps, log_time_index
+from tdlm_lightning.physics.feedforward import forward
+from tdlm_lightning.physics.observables import (
+    auto_correlation,
+    global_average,
+    overlap_matrix,
+    sample_of_replica,
+    within_sample_pair_mean,
+)
+from tdlm_lightning.physics.state import REPLICA_DIM, TdlmState
+
+
+class CorrelationMonitor(ClockedObserver):
+    """Snapshots at each t_w; c, C after every t_w; q, Q, q_test and overlap matrices after the spawn."""
+
+    def __init__(self, recorder: RunRecorder, points_per_decade: float, waiting: Mapping[float, int],
+                 spawn_t_w: float | None = None, overlap_steps: Sequence[int] = (), test_overlaps: bool = True) -> None:
+        """`waiting` maps each waiting time to its MD step (`RunSteps.waiting`); `spawn_t_w` is the one
+        at which replicas are spawned (None: no replica correlations); `overlap_steps` are the MD
+        steps whose overlap matrices are kept."""
+        super().__init__()
+        self.recorder = recorder
+        self.points_per_decade = points_per_decade
+        self.t_w_steps = dict(waiting)
+        self.spawn_t_w = spawn_t_w
+        self.overlap_steps = set(overlap_steps)
+        self.test_overlaps = test_overlaps
+        self.snapshots: dict[float, tuple[Tensor, ...]] = {}
+        # CPU tensors (not numpy arrays), so checkpoints load with torch.load(weights_only=True).
+        self.matrices: dict[str, list[Any]] = {"t": [], "step": [], "q": [], "Q": [], "q_test": []}
+
+    # ----------------------------------------------------------------------------- clocks
+    def setup(self, trainer: L.Trainer, pl_module: L.LightningModule, stage: str) -> None:
+        total = pl_module.total_steps
+        self.grids = {t_w: EventClock(s + k for k in log_spaced_steps(total - s, self.points_per_decade))
+                      for t_w, s in self.t_w_steps.items()}
+        self.clock = EventClock(set().union(*(g.steps for g in self.grids.values()), self.overlap_steps))
+
+    @property
+    def replica_pairs(self) -> bool:
+        return self.spawn_t_w is not None
+
+    # ----------------------------------------------------------------------- measurements
+    @torch.no_grad()
+    def measure(self, trainer: L.Trainer, machine: L.LightningModule) -> None:
+        step = machine.md_step
+        state = tuple(t.detach() for t in machine.state)
+        for t_w, t_w_step in self.t_w_steps.items():
+            if step == t_w_step:
+                self.snapshots[t_w] = tuple(t.clone() for t in state)
+            if t_w in self.snapshots and step in self.grids[t_w]:
+                self._auto_correlations(machine, t_w, state)
+        if self.replica_pairs and self.spawn_t_w in self.snapshots and step in self.grids[self.spawn_t_w]:
+            self._replica_correlations(machine, state, keep=step in self.overlap_steps)
+
+    def _layer_values(self, machine: L.LightningModule, quantity: str, t_w: float,
+                      per_layer: list[Tensor]) -> None:
+        """Rows for layers 1..n and the global average (layer 0) of per-replica values."""
+        layers = list(range(len(per_layer) + 1))
+        values = torch.stack([global_average(per_layer), *per_layer], dim=1)
+        t_w_step = self.t_w_steps[t_w]
+        t = elapsed(machine, t_w_step)
+        tags = {l: f"{quantity}/tw={t_w:g}/{'global' if l == 0 else f'l{l:02d}'}" for l in layers}
+        stats = self.recorder.record_replicas(machine, quantity, values, layers, tags, t_w=t_w, t_w_step=t_w_step)
+        if t > 0:
+            for l in layers:
+                self.recorder.log_scalar(f"aging_{tags[l]}", stats[0, l], log_time_index(t))
+
+    def _auto_correlations(self, machine: L.LightningModule, t_w: float, state: tuple[Tensor, ...]) -> None:
+        reference = self.snapshots[t_w]
+        grow = machine.n_total // reference[1].shape[0]
+        if grow > 1:  # a snapshot taken before the spawn serves all replicas of its sample
+            reference = tuple(r.repeat_interleave(grow, dim=d) for r, d in zip(reference, REPLICA_DIM.values()))
+            self.snapshots[t_w] = reference
+        now, then = TdlmState(*state), TdlmState(*reference)
+        for quantity, now_layers, then_layers in (("c", now.spin_layers(), then.spin_layers()),
+                                                  ("C", now.weight_layers(), then.weight_layers())):
+            per_layer = [auto_correlation(x, x0) for x, x0 in zip(now_layers, then_layers)]
+            self._layer_values(machine, quantity, t_w, per_layer)
+
+    def _replica_correlations(self, machine: L.LightningModule, state: tuple[Tensor, ...], keep: bool) -> None:
+        now = TdlmState(*state)
+        groups = {"q": now.spin_layers(), "Q": now.weight_layers()}
+        if self.test_overlaps:
+            groups["q_test"] = forward(machine.state, machine.test_images, "sign")[0]
+        t = elapsed(machine, self.t_w_steps[self.spawn_t_w])
+        n_s, n_r = machine.n_samples, machine.n_replicas
+        for quantity, layers in groups.items():
+            matrices = torch.stack([overlap_matrix(x) for x in layers])
+            stats = [within_sample_pair_mean(m, n_s, n_r)[:2] for m in (global_average(matrices.movedim(0, -1)),
+                                                                          *matrices)]
+            stats = torch.tensor([[float(m), float(s)] for m, s in stats])
+            for layer, (mean, sem) in enumerate(stats.tolist()):
+                tag = f"{quantity}/tw={self.spawn_t_w:g}/{'global' if layer == 0 else f'l{layer:02d}'}"
+                self.recorder.record(tag, quantity, layer, self.spawn_t_w, t, machine.md_step, mean, sem, n_s)
+                if t > 0:
+                    self.recorder.log_scalar(f"aging_{tag}", mean, log_time_index(t))
+            if keep:
+                self.matrices[quantity].append(matrices.cpu())
+        if keep:
+            self.matrices["t"].append(t)
+            self.matrices["step"].append(machine.md_step)
+            self._write_overlaps(machine)
+
+    def _write_overlaps(self, machine: L.LightningModule) -> None:
+        arrays = {k: torch.stack(v).numpy() if isinstance(v[0], Tensor) else np.asarray(v)
+                  for k, v in self.matrices.items() if len(v)}
+        arrays.update(sample_of_replica=sample_of_replica(machine.n_samples, machine.n_replicas).numpy(),
+                      t_w=np.float64(self.spawn_t_w), n_samples=np.int64(machine.n_samples),
+                      n_replicas=np.int64(machine.n_replicas))
+        buffer = io.BytesIO()
+        np.savez_compressed(buffer, **arrays)
+        atomic_write(self.recorder.run_dir.overlaps, lambda f: f.write(buffer.getvalue()))
+
+    # --------------------------------------------------------------------- checkpointing
+    def state_dict(self) -> dict[str, Any]:
+        return {**super().state_dict(), "snapshots": self.snapshots, "matrices": self.matrices}
+
+    def load_state_dict(self, state_dict: dict[str, Any]) -> None:
+        super().load_state_dict(state_dict)
+        self.snapshots = dict(state_dict["snapshots"])
+        self.matrices = {k: list(v) for k, v in state_dict["matrices"].items()}

@@ -1,0 +1,52 @@
+"""Energies, kinetic temperature and accuracies on a log-spaced clock from t = 0."""
+
+from __future__ import annotations
+
+import lightning as L
+import torch
+
+from tdlm_lightning.lightning.callbacks.clocked import ClockedObserver
+from tdlm_lightning.lightning.callbacks.recorder import RunRecorder
+from tdlm_lightning.md.clock import EventClock, log_spaced_steps
+
+
+class TrainingMonitor(ClockedObserver):
+    """Measures E_l(t), E_l(t)/E_l(0) (per layer and total), T_kin and A(t) of both test networks.
+
+    Measurement steps: 0, then `points_per_decade` log-spaced steps per decade, and the final
+    step. Energies come from the forces already computed for the next MD step (no extra cost).
+    """
+
+    def __init__(self, recorder: RunRecorder, points_per_decade: float = 10) -> None:
+        super().__init__()
+        self.recorder = recorder
+        self.points_per_decade = points_per_decade
+
+    def setup(self, trainer: L.Trainer, pl_module: L.LightningModule, stage: str) -> None:
+        self.clock = EventClock(log_spaced_steps(pl_module.total_steps, self.points_per_decade))
+
+    @torch.no_grad()
+    def measure(self, trainer: L.Trainer, machine: L.LightningModule) -> None:
+        depth = machine.hparams.depth
+        layers = list(range(depth + 1))  # 0 = total
+        ratio = machine.energy_ratio()
+        energies = machine.energies()
+        total = energies.sum(dim=1, keepdim=True)
+        total_ratio = total / machine.initial_energy.sum(dim=1, keepdim=True)
+        rec = self.recorder
+
+        def layer_tags(prefix: str) -> dict[int, str]:
+            return {l: f"{prefix}/{'total' if l == 0 else f'l{l:02d}'}" for l in layers}
+
+        rec.record_replicas(machine, "energy", torch.cat([total, energies], 1), layers, layer_tags("energy"))
+        rec.record_replicas(machine, "energy_ratio", torch.cat([total_ratio, ratio], 1), layers,
+                            layer_tags("energy_ratio"))
+        t = machine.time
+        kinetic = float(trainer.optimizers[0].kinetic_temperature())
+        rec.record("dynamics/kinetic_temperature", "kinetic_temperature", 0, 0.0, t, machine.md_step,
+                   kinetic, float("nan"), 1)
+        rec.record("dynamics/time", "time", 0, 0.0, t, machine.md_step, t, float("nan"), 1)
+        for split in ("test", "train"):
+            for activation, acc in machine.accuracies(split).items():
+                name = f"{split}_accuracy_{activation}"
+                rec.record_replicas(machine, name, acc.unsqueeze(1), [0], {0: f"accuracy/{split}_{activation}"})

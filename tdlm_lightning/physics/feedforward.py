@@ -1,0 +1,51 @@
+"""The feed-forward test networks of Appendix D, run with the TDLM's instantaneous weights.
+
+Two networks share the weights J_l and differ in the activation:
+- "sign": S_l = sgn(J_l S_{l-1} / sqrt(N_{l-1})), the paper's test network (sgn(0) := +1);
+- "tanh": S_l = tanh(J_l S_{l-1}), the map the Hamiltonian itself asks each layer to satisfy.
+On small runs the two can disagree a lot, so both are reported.
+The prediction is the argmax of the output layer's local field: digit index 0 for the label
+(+1, -1) and index 1 for (-1, +1).
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import Tensor
+from torchmetrics.functional.classification import multiclass_accuracy
+
+from tdlm_lightning.physics.state import TdlmState
+
+ACTIVATIONS = ("sign", "tanh")
+
+
+def _activate(field: Tensor, activation: str, fan_in: int) -> Tensor:
+    if activation == "sign":
+        # The 1/sqrt(N_{l-1}) of Appendix D cannot change a sign; it is kept for fidelity.
+        return torch.where(field / math.sqrt(fan_in) >= 0, 1.0, -1.0).to(field.dtype)
+    if activation == "tanh":
+        return torch.tanh(field)
+    raise ValueError(f"activation must be one of {ACTIVATIONS}, got {activation!r}")
+
+
+def forward(state: TdlmState, images: Tensor, activation: str) -> tuple[list[Tensor], Tensor]:
+    """Hidden representations [R, M, N] for l = 1..L-1 and the output local field [R, M, N_L]."""
+    R = state.J_in.shape[0]
+    x = images.expand(R, -1, -1)
+    hidden = []
+    for J in state.weight_layers()[:-1]:
+        x = _activate(torch.bmm(x, J.transpose(1, 2)), activation, J.shape[-1])
+        hidden.append(x)
+    return hidden, torch.bmm(x, state.J_out.transpose(1, 2))
+
+
+def accuracy(state: TdlmState, images: Tensor, labels: Tensor, activation: str) -> Tensor:
+    """Per-replica accuracy [R] of the feed-forward network on (images, +/-1 one-hot labels)."""
+    _, field = forward(state, images, activation)
+    predictions = field.argmax(dim=-1)
+    targets = labels.argmax(dim=-1).expand_as(predictions)
+    return multiclass_accuracy(
+        predictions, targets, num_classes=labels.shape[-1], average="micro", multidim_average="samplewise"
+    )
