@@ -85,7 +85,8 @@ class NaiveReplica(nn.Module):
     def __init__(self, state: TdlmState, replica: int) -> None:
         super().__init__()
         S, J_in, J_mid, J_out = state
-        self.spins = nn.ParameterList([nn.Parameter(s[replica].T.clone()) for s in S])
+        self.spins = nn.ParameterList([nn.Parameter(s[replica].T.clone(memory_format=torch.contiguous_format))
+                                     for s in S])  # [M, N], row-major
         self.weights = nn.ParameterList([nn.Parameter(J_in[replica].clone()),
                                          *(nn.Parameter(j[replica].clone()) for j in J_mid),
                                          nn.Parameter(J_out[replica].clone())])

@@ -23,9 +23,9 @@ SWEEPS = {"alpha": ["ln_alpha=1.0,1.5,2.0"], "t_w": ["replicas.t_w=0.2,0.5"]}
 
 
 def make_tiny_sweeps(base: Path) -> dict[str, Path]:
-    """Two smoke-preset sweeps under base (an ln alpha sweep and a t_w sweep), made once per session.
+    """Two smoke-preset sweeps under base (an ln alpha sweep and a t_w sweep), made once per test run.
 
-    Shared with test_notebooks.py through the session's base temp folder: a marker file says
+    Shared with test_notebooks.py through pytest's base temp folder: a marker file says
     they are complete, so the second module reuses them instead of running them again.
     """
     dirs = {name: base / name for name in SWEEPS}

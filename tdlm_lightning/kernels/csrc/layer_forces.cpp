@@ -62,28 +62,37 @@ inline void block_products(const T* A, int64_t a_row, int64_t a_col, const T* sr
   }
 }
 
+// dst[i, mu] (+)= sum_k A[i * a_row + k * a_col] src[k, mu] for the n_rows rows of dst, all M
+// images, block by block: J x into the fields (Add = false), J^T d onto dE/dS (Add = true).
+template <typename T, bool Add>
+void products(const T* A, int64_t a_row, int64_t a_col, const T* src, int64_t M, int64_t n_k, int64_t n_rows,
+              T* __restrict dst) {
+  T block[B][V];
+  for (int64_t mu = 0; mu < M; mu += V) {
+    const int64_t n = std::min(V, M - mu);
+    for (int64_t i0 = 0; i0 < n_rows; i0 += B) {
+      const int64_t nb = std::min(B, n_rows - i0);
+      if (nb == B && n == V) {
+        block_products<T, true>(A, a_row, a_col, src, M, n_k, i0, nb, mu, n, block);
+      } else {
+        block_products<T, false>(A, a_row, a_col, src, M, n_k, i0, nb, mu, n, block);
+      }
+      for (int64_t i = 0; i < nb; i++)
+        for (int64_t t = 0; t < n; t++) {
+          T& out = dst[(i0 + i) * M + mu + t];
+          out = Add ? out + block[i][t] : block[i][t];
+        }
+    }
+  }
+}
+
 // Pass 1: th = tanh(J x) (or of the fields already in th) and r = y - th; returns E = ||r||.
 // The fields go block by block into th, then tanh and r run as one flat loop (inside a
 // block's short rows the compiler does not vectorise the tanh).
 template <typename T, bool FromFields>
 double forward_layer(const T* J, const T* x, const T* __restrict y, T* __restrict th, T* __restrict res, int64_t M,
                      int64_t n_in, int64_t n_out) {
-  if (!FromFields) {
-    T h[B][V];
-    for (int64_t mu = 0; mu < M; mu += V) {
-      const int64_t n = std::min(V, M - mu);
-      for (int64_t o0 = 0; o0 < n_out; o0 += B) {
-        const int64_t nb = std::min(B, n_out - o0);
-        if (nb == B && n == V) {
-          block_products<T, true>(J, n_in, 1, x, M, n_in, o0, nb, mu, n, h);
-        } else {
-          block_products<T, false>(J, n_in, 1, x, M, n_in, o0, nb, mu, n, h);
-        }
-        for (int64_t i = 0; i < nb; i++)
-          for (int64_t t = 0; t < n; t++) th[(o0 + i) * M + mu + t] = h[i][t];
-      }
-    }
-  }
+  if (!FromFields) products<T, false>(J, n_in, 1, x, M, n_in, n_out, th);
   const T cap = tanh_cap<T>();
 #pragma omp simd
   for (int64_t i = 0; i < n_out * M; i++) {
@@ -122,20 +131,7 @@ void backward_layer(const T* J, const T* x, T* th, T* res, T* grad_J, T* grad_x,
       grad_J[o * n_in + k] = lanes_total(acc);
     }
   }
-  T down[B][V];
-  for (int64_t mu = 0; mu < M; mu += V) {
-    const int64_t n = std::min(V, M - mu);
-    for (int64_t k0 = 0; k0 < n_in; k0 += B) {
-      const int64_t nb = std::min(B, n_in - k0);
-      if (nb == B && n == V) {
-        block_products<T, true>(J, 1, n_in, th, M, n_out, k0, nb, mu, n, down);
-      } else {
-        block_products<T, false>(J, 1, n_in, th, M, n_out, k0, nb, mu, n, down);
-      }
-      for (int64_t i = 0; i < nb; i++)
-        for (int64_t t = 0; t < n; t++) grad_x[(k0 + i) * M + mu + t] += down[i][t];
-    }
-  }
+  products<T, true>(J, 1, n_in, th, M, n_out, n_in, grad_x);
 }
 
 template <typename T>
