@@ -173,7 +173,8 @@ def bench_train_path(args: argparse.Namespace, steps: int) -> float:
     from tdlm_lightning.run import build_run, execute
 
     overrides = [f"data.n_train={args.M}", "data.n_test=2", f"machine.width={args.N}", f"machine.depth={args.L}",
-                 f"replicas.n_samples={args.replicas}", f"machine.dtype={args.dtype}", f"dynamics.dt={DT}",
+                 f"replicas.n_samples={args.replicas}", "replicas.n_replicas=1", "replicas.t_w=null",
+                 f"machine.dtype={args.dtype}", f"dynamics.dt={DT}",
                  f"dynamics.temperature={TEMPERATURE}", f"dynamics.friction={FRICTION}", f"t_max={steps * DT}",
                  f"machine.backend={args.backend}", "observe.points_per_decade=1", "trainer.enable_progress_bar=false",
                  "logger.tensorboard=false", "checkpoint.every_steps=0", "checkpoint.on_signal=false",

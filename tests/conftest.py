@@ -55,8 +55,10 @@ def make_state():
 
 CONF_DIR = str(__import__("pathlib").Path(__file__).resolve().parents[1] / "conf")
 
+# No replicas unless a test asks for them (replicas.n_replicas, replicas.t_w).
 TINY = ["data.n_train=20", "data.n_test=20", "machine.width=4", "machine.depth=4", "replicas.n_samples=2",
-        "t_max=1.0", "observe.points_per_decade=4", "trainer.enable_progress_bar=false", "logger.tensorboard=false"]
+        "replicas.n_replicas=1", "replicas.t_w=null", "t_max=1.0", "observe.points_per_decade=4",
+        "trainer.enable_progress_bar=false", "logger.tensorboard=false"]
 
 
 def compose(overrides: list[str]):

@@ -94,6 +94,13 @@ def test_phase_diagram_table_is_every_runs_layer_profile(analysed, tiny_sweeps):
     assert len(merged) == len(grid) == len(layers) == 3 * 3  # 3 runs x (L - 1 = 3) hidden layers
     np.testing.assert_array_equal(merged.q_star_x, merged.q_star_y)
     assert (merged.phase_x == merged.phase_y).all()
+    # Both readings and the collapse test travel with the profile.
+    for column in ("q_star_normalised", "s2_star"):
+        np.testing.assert_array_equal(merged[f"{column}_x"], merged[f"{column}_y"])
+    assert set(grid.phase) <= {"liquid", "solid", "collapsed"}
+    assert ((grid.phase == "collapsed") == (grid.s2_star < 1 / math.e)).all()
+    profile = pd.read_csv(analysed["alpha"] / "q_profiles_vs_ln_alpha.csv")
+    assert {"q_star", "q_star_normalised", "s2_star", "phase"} <= set(profile.columns)
 
 
 def test_pq_histograms_are_normalised_and_split_by_pair_kind(analysed, tiny_sweeps):

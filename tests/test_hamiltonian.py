@@ -13,7 +13,7 @@ from tdlm_lightning.physics.state import TdlmState
 
 ANALYTIC = [TorchForces, pytest.param(NativeForces, marks=needs_native)]
 # (depth, width, n_train, replicas): depth 2 (no J_mid), widths that do and do not fill the
-# kernels' blocks of 5 neurons and 8 images, and L=10, N=10, M=10, R=7 (many replicas, few images).
+# kernels' blocks of 10 neurons and 8 images, and L=10, N=10, M=10, R=7 (many replicas, few images).
 SHAPES = [(2, 3, 5, 1), (3, 1, 17, 2), (4, 7, 33, 3), (5, 10, 8, 2), (10, 10, 10, 7), (3, 12, 40, 2)]
 
 

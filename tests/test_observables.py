@@ -97,6 +97,47 @@ def test_identical_replicas_give_mean_square_everywhere():
     np.testing.assert_allclose(obs.auto_correlation(x, x).numpy(), mean_square, rtol=0, atol=1e-12)
 
 
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+def test_mean_square_is_the_overlap_diagonal(dtype):
+    x = _uniform(R, N, M, dtype=dtype, seed=16)
+    s2 = obs.mean_square(x)
+    assert s2.dtype == dtype and s2.shape == (R,)
+    np.testing.assert_allclose(s2.double().numpy(), np.diag(_loop_overlap(x.double().numpy())), rtol=0,
+                               atol=TOL[dtype])
+
+
+def test_normalised_overlap_is_one_for_identical_replicas_of_any_size():
+    one = _uniform(1, M, N, seed=17)
+    scale = torch.linspace(0.1, 1.0, R, dtype=torch.float64)[:, None, None]  # shrunk copies of one state
+    for x in (one.repeat_interleave(R, dim=0), scale * one):
+        q = obs.normalised_overlap(obs.overlap_matrix(x))
+        np.testing.assert_allclose(q.numpy(), 1.0, rtol=0, atol=1e-12)
+        mean, _, per_sample = obs.within_sample_pair_mean(q, N_S, N_R)
+        assert mean.item() == pytest.approx(1.0, abs=1e-12) and per_sample.shape == (N_S,)
+
+
+def test_normalised_overlap_matches_hand_computation():
+    # Three replicas of D = 2 elements: x_a = (0.8, 0), x_b = (0.4, 0.4), x_c = (0, -0.6).
+    # q_ab = 0.32/2, q_aa = 0.64/2, q_bb = 0.32/2: q_ab / sqrt(q_aa q_bb) = 0.32 / sqrt(0.64 * 0.32)
+    # = 1/sqrt(2) (the cosine of 45 degrees); q_bc = -0.24/2, q_cc = 0.36/2: -1/sqrt(2); q_ac = 0.
+    x = torch.tensor([[0.8, 0.0], [0.4, 0.4], [0.0, -0.6]], dtype=torch.float64)
+    h = 1 / math.sqrt(2)
+    expected = np.array([[1, h, 0], [h, 1, -h], [0, -h, 1]])
+    np.testing.assert_allclose(obs.normalised_overlap(obs.overlap_matrix(x)).numpy(), expected, rtol=0, atol=1e-12)
+    # The pair mean within one sample of three replicas: (h + 0 - h) / 3.
+    mean = obs.within_sample_pair_mean(obs.normalised_overlap(obs.overlap_matrix(x)), 1, 3)[0]
+    assert mean.item() == pytest.approx(0.0, abs=1e-12)
+    # A stack of layers [2, R, R], float32 in and out, bounded by 1 (Cauchy-Schwarz).
+    layers = torch.stack([obs.overlap_matrix(_uniform(R, M, N, dtype=torch.float32, seed=s)) for s in (18, 19)])
+    q = obs.normalised_overlap(layers)
+    assert q.dtype == torch.float32 and q.shape == (2, R, R)
+    assert q.abs().max().item() <= 1 + 1e-6
+    zero = obs.normalised_overlap(obs.overlap_matrix(torch.zeros(2, 3, dtype=torch.float64)))
+    assert torch.isnan(zero).all()  # no direction for an all-zero replica
+    with pytest.raises(ValueError, match="overlap"):
+        obs.normalised_overlap(torch.zeros(3, 2))
+
+
 def test_independent_uniform_replicas_have_zero_overlap():
     # q^{ab} for independent U(-1,1) replicas is a mean of D products with mean 0 and variance
     # E[x^2]^2 = 1/9, so its std is 1/(3 sqrt(D)). The 190 pairs are pairwise uncorrelated

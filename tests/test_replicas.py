@@ -120,7 +120,51 @@ def test_tidy_file_tensorboard_and_figures_agree(spawned_run):
     last = rows(frame, "q").query("layer > 0")
     last = last[last.step == last.step.max()].sort_values("layer")
     np.testing.assert_allclose(layers.q_star, last["mean"])
-    assert set(layers.phase) <= {"liquid", "solid"}
+    assert set(layers.phase) <= {"liquid", "solid", "collapsed"}
+
+
+def test_mean_square_and_normalised_overlap_are_logged_and_sane(spawned_run):
+    """<S_l^2>(t) from t = 0 on the training clock, q_normalised after the spawn, both in layers.csv."""
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    run, run_dir, frame, _ = spawned_run
+    depth = run.machine.hparams.depth
+    s2 = frame[frame.quantity == "S2"]
+    energy_steps = set(frame[frame.quantity == "energy"].step)
+    assert set(s2.step) == energy_steps and s2.step.min() == 0 and (s2.t_w == 0).all()
+    assert sorted(s2.layer.unique()) == list(range(depth))  # 0 = mean over the hidden layers 1..L-1
+    assert ((s2["mean"] >= 0) & (s2["mean"] <= 1)).all()
+    wide = s2.pivot_table(index="step", columns="layer", values="mean")
+    np.testing.assert_allclose(wide[0], wide[list(range(1, depth))].mean(axis=1), rtol=1e-6)
+    # At t = 0 the spins are U(-1, 1): <S^2> = 1/3 within a few std of a mean over M N elements.
+    assert (wide.loc[0] - 1 / 3).abs().max() < 0.05
+    # At t_max, S2 is the diagonal of the saved overlap matrices, averaged over all replicas.
+    q_end = np.load(run_dir / "overlaps.npz")["q"][-1]  # [L-1, R, R] at t = 2.8, the last step
+    diagonal = np.diagonal(q_end, axis1=1, axis2=2).mean(axis=1)
+    np.testing.assert_allclose(wide.loc[run.machine.total_steps, 1:].to_numpy(), diagonal, rtol=1e-5)
+
+    qn = rows(frame, "q_normalised")
+    assert set(qn.step) == set(rows(frame, "q").step)
+    assert (qn["mean"].abs() <= 1 + 1e-6).all()
+    np.testing.assert_allclose(qn.query("t == 0")["mean"], 1.0, atol=1e-6)  # identical replicas
+
+    layers = pd.read_csv(run_dir / "layers.csv")
+    assert {"s2_star", "s2_star_sem", "q_star_normalised", "q_star_normalised_sem"} <= set(layers.columns)
+    final = wide.loc[run.machine.total_steps]
+    np.testing.assert_allclose(layers.s2_star, final.loc[layers.layer].to_numpy())
+    assert ((layers.s2_star >= 0) & (layers.s2_star <= 1)).all()
+    assert (layers.q_star_normalised.abs() <= 1 + 1e-6).all()
+    # |q^ab| <= sqrt(q^aa q^bb) <= (q^aa + q^bb) / 2, so the pair mean q_l* is at most <S_l^2>.
+    assert (layers.q_star <= layers.s2_star + 1e-6).all()
+    collapsed = layers.s2_star < 1 / math.e
+    assert (layers.phase[collapsed] == "collapsed").all()
+    assert (layers.phase[~collapsed] != "collapsed").all()
+
+    events = EventAccumulator(str(run_dir / "tensorboard"))
+    events.Reload()
+    tags = set(events.Tags()["scalars"])
+    assert {"S2/global", "S2/l01", "q_normalised/tw=0.2/l01"} <= tags
+    assert (run_dir / "figures" / "S2_layers.png").stat().st_size > 1000
 
 
 def test_aging_correlations_decay_slower_for_larger_waiting_times(tiny_config, tmp_path):

@@ -170,3 +170,13 @@ def test_a_later_waiting_time_branches_from_the_checkpoint_before_an_earlier_spa
     branched = train(tmp_path / "branched", "replicas.t_w=0.8", f"ckpt_path={branch_point}")
     assert scratch.returncode == 0 and branched.returncode == 0, branched.stderr[-2000:]
     assert_same_run(tmp_path / "scratch", tmp_path / "branched")
+
+
+def test_a_checkpoint_of_another_spin_layout_is_refused_before_loading():
+    from tdlm_lightning.lightning.machine import ThermalMachine
+
+    machine = ThermalMachine(width=3, depth=3, n_train=5, n_input=4)
+    checkpoint = {"hyper_parameters": dict(machine.hparams), "tdlm": {"md_step": 7, "n_replicas": 1},
+                  "state_dict": {"S": machine.S.detach().transpose(2, 3).clone()}}  # [L-1, R, M, N]
+    with pytest.raises(ValueError, match=r"spins S have shape \[2, 1, 5, 3\].*\[2, 1, 3, 5\]"):
+        machine.on_load_checkpoint(checkpoint)

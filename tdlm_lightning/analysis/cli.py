@@ -18,6 +18,7 @@ import matplotlib.pyplot as plt
 import pandas as pd
 
 from tdlm_lightning.analysis import sweep_plots as sp
+from tdlm_lightning.analysis.run_summary import LAYER_COLUMNS
 from tdlm_lightning.analysis.sweep import FINISHED, gather, load_overlaps, load_sweep
 from tdlm_lightning.io.run_dir import LAYERS, METRICS, RELAXATION
 
@@ -108,9 +109,10 @@ def _sweep_figures(report: Report, sweep_dir: Path, finished: pd.DataFrame, ids:
     else:
         label = key or "ln_alpha"
         column = "spawn_t_w" if label == "t_w" else label  # gather's name for the run's t_w
-        profile = layers[["run", column, "layer", "q_star", "q_star_sem", "q_test_star", "q_test_star_sem", "phase"]]
-        report.save(f"q_profiles_vs_{label}", f"q_l* vs l per {KEY_NAMES[label]}", "Figs. 3d, S5, S6c",
-                    sp.plot_q_profiles(profile, column), profile, used(profile))
+        layers = layers.reindex(columns=[*layers.columns.drop(LAYER_COLUMNS, errors="ignore"), *LAYER_COLUMNS])
+        profile = layers[["run", column, *LAYER_COLUMNS]]  # a column a layers.csv lacks is NaN
+        report.save(f"q_profiles_vs_{label}", f"q_l* (raw and self-normalised) vs l per {KEY_NAMES[label]}",
+                    "Figs. 3d, S5, S6c", sp.plot_q_profiles(profile, column), profile, used(profile))
         _phase_diagram(report, finished, layers, key, used)
 
     if key not in (None, "t_w") or grid_reason:
@@ -141,8 +143,9 @@ def _phase_diagram(report: Report, finished: pd.DataFrame, layers: pd.DataFrame,
         report.skip(title, "fewer than 2 ln alpha values with q_l*")
         return
     fit = sp.xi_fit_table(xi)
-    grid = layers[["run", "ln_alpha", "layer", "q_star", "phase"]]
-    report.save("phase_diagram", "ln alpha vs l coloured by q_l*, 1/e boundary, xi_s fit", "Figs. 1b, S5",
+    grid = layers[["run", "ln_alpha", "layer", "q_star", "q_star_normalised", "s2_star", "phase"]]
+    report.save("phase_diagram", "ln alpha vs l coloured by q_l* (raw and self-normalised), 1/e boundary, "
+                "collapsed layers, xi_s fit", "Figs. 1b, S5",
                 sp.plot_phase_diagram(grid, xi, fit), grid, used(grid))
     xi.to_csv(report.out / "xi_s.csv", index=False)
     fit.to_csv(report.out / "xi_fit.csv", index=False)

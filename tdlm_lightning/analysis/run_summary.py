@@ -1,9 +1,9 @@
-"""Per-run physics from a run's tidy table: E*, A*, tau_l^c, tau_l^C, q_l*, liquid/solid layers.
+"""Per-run physics from a run's tidy table: E*, A*, tau_l^c, tau_l^C, q_l*, liquid/solid/collapsed layers.
 
 Written next to the run's metrics.csv as `relaxation.csv` (quantity, layer, t_w, tau: the paper's
 un-normalised 1/e crossing; tau_normalised: the 1/e crossing of c(t, t_w) / c(0, t_w)) and
-`layers.csv` (layer, q_star, q_star_sem, q_test_star, q_test_star_sem, phase), and summarised
-in run.json. It reads only the tidy table, so it works the same on a finished run directory.
+`layers.csv` (`LAYER_COLUMNS`), and summarised in run.json. It reads only the tidy table, so it
+works the same on a finished run directory.
 """
 
 from __future__ import annotations
@@ -11,7 +11,6 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 import pandas as pd
 
 from tdlm_lightning.analysis.phases import classify_layers, solid_depth
@@ -30,18 +29,40 @@ def final_values(frame: pd.DataFrame, quantity: str, t_w: float | None = None) -
     return rows[rows.step == rows.step.max()].sort_values("layer")
 
 
+# layers.csv, one row per hidden layer at t*: q_l* (raw, as the paper), the self-normalised
+# q_l^{ab} / sqrt(q_l^{aa} q_l^{bb}) (pair mean), the mean square <S_l^2>, the test-time overlap,
+# and the phase (liquid, solid or collapsed: `analysis.phases`).
+LAYER_COLUMNS = ["layer", "q_star", "q_star_sem", "q_star_normalised", "q_star_normalised_sem", "s2_star",
+                 "s2_star_sem", "q_test_star", "q_test_star_sem", "phase"]
+
+
+def _at_step(frame: pd.DataFrame, quantity: str, step: int, t_w: float | None = None) -> pd.DataFrame:
+    """Per-layer (mean, sem) of `quantity` measured at `step`, indexed by layer (empty if none)."""
+    rows = frame[(frame.quantity == quantity) & (frame.step == step)]
+    if t_w is not None:
+        rows = rows[rows.t_w == t_w]
+    return rows.set_index("layer")[["mean", "sem"]]
+
+
 def layer_profile(frame: pd.DataFrame, t_w: float) -> pd.DataFrame:
-    """q_l* = q_l(t*, t_w) of the hidden layers with its phase, and the test-time overlaps."""
+    """q_l* = q_l(t*, t_w) of the hidden layers, its self-normalised form, <S_l^2>(t*), the
+    test-time overlaps and the phase; columns `LAYER_COLUMNS` (NaN where a quantity is missing)."""
     q = final_values(frame, "q", t_w)
     q = q[q.layer > 0]
     if q.empty:
-        return pd.DataFrame(columns=["layer", "q_star", "q_star_sem", "q_test_star", "q_test_star_sem", "phase"])
-    profile = classify_layers(dict(zip(q.layer.astype(int), q["mean"])))
-    profile["q_star_sem"] = q["sem"].to_numpy()
-    test = final_values(frame, "q_test", t_w).set_index("layer")
-    profile["q_test_star"] = profile.layer.map(test["mean"]) if not test.empty else np.nan
-    profile["q_test_star_sem"] = profile.layer.map(test["sem"]) if not test.empty else np.nan
-    return profile[["layer", "q_star", "q_star_sem", "q_test_star", "q_test_star_sem", "phase"]]
+        return pd.DataFrame(columns=LAYER_COLUMNS)
+    step = int(q.step.iloc[0])
+    layers = q.layer.astype(int).to_numpy()
+    profile = pd.DataFrame({"layer": layers, "q_star": q["mean"].to_numpy(), "q_star_sem": q["sem"].to_numpy()})
+    for column, quantity, when in (("q_star_normalised", "q_normalised", t_w), ("s2_star", "S2", None),
+                                   ("q_test_star", "q_test", t_w)):
+        values = _at_step(frame, quantity, step, when)
+        profile[column] = profile.layer.map(values["mean"]).astype(float)
+        profile[f"{column}_sem"] = profile.layer.map(values["sem"]).astype(float)
+    # A table without S2 gets no collapse test.
+    squares = dict(zip(layers, profile.s2_star)) if profile.s2_star.notna().all() else None
+    profile["phase"] = classify_layers(dict(zip(layers, profile.q_star)), s2_star=squares).phase.to_numpy()
+    return profile[LAYER_COLUMNS]
 
 
 def summarize_run(frame: pd.DataFrame, depth: int, spawn_t_w: float | None, run_dir: str | Path | None = None
@@ -64,7 +85,9 @@ def summarize_run(frame: pd.DataFrame, depth: int, spawn_t_w: float | None, run_
         if len(profile) != depth - 1:
             raise ValueError(f"q_l* covers layers {list(profile.layer)}, expected 1..{depth - 1}")
         xi_s, xi_l = solid_depth(dict(zip(profile.layer, profile.q_star)))
-        summary.update(xi_s=xi_s, xi_l=xi_l, q_star=dict(zip(map(int, profile.layer), map(float, profile.q_star))))
+        per_layer = {name: dict(zip(map(int, profile.layer), profile[name].tolist()))
+                     for name in ("q_star", "q_star_normalised", "s2_star", "phase")}
+        summary.update(xi_s=xi_s, xi_l=xi_l, **per_layer)
     if run_dir is not None:
         files = RunDir(run_dir)
         atomic_write_csv(files.relaxation, taus)

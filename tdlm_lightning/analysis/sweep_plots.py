@@ -79,16 +79,24 @@ def plot_training_series(table: pd.DataFrame, key: str) -> plt.Figure:
 
 
 def plot_q_profiles(layers: pd.DataFrame, key: str = "ln_alpha") -> plt.Figure:
-    """q_l* against l, one line per run labelled by key, with the 1/e liquid/solid line (Figs. 3d, S5, S6c)."""
+    """q_l* against l, one colour per run labelled by key (solid: raw, dashed: self-normalised), the
+    collapsed layers crossed, with the 1/e liquid/solid line (Figs. 3d, S5, S6c)."""
     fig, ax = plt.subplots(figsize=(5.5, 4))
     runs = layers.drop_duplicates("run")[["run", key]].sort_values(key)
     cmap = plt.get_cmap("viridis")
     for k, (run, value) in enumerate(runs.itertuples(index=False)):
         rows = layers[layers.run == run]
-        ax.errorbar(rows.layer, rows.q_star, yerr=rows.q_star_sem.fillna(0), marker="o", ms=3,
-                    color=cmap(k / max(1, len(runs) - 1)), label=_label(key, value))
+        color = cmap(k / max(1, len(runs) - 1))
+        ax.errorbar(rows.layer, rows.q_star, yerr=rows.q_star_sem.fillna(0), marker="o", ms=3, color=color,
+                    label=_label(key, value))
+        if "q_star_normalised" in rows and rows.q_star_normalised.notna().any():
+            ax.plot(rows.layer, rows.q_star_normalised, ls="--", marker="o", ms=3, mfc="none", color=color)
+    collapsed = layers[layers.phase == "collapsed"]
+    if not collapsed.empty:
+        ax.plot(collapsed.layer, collapsed.q_star, "kx", ms=7, label="collapsed")
     ax.axhline(INV_E, color="r", ls="--", lw=0.8, label="1/e")
-    ax.set(xlabel="layer l", ylabel="q_l*", title="replica overlap at t*")
+    ax.set(xlabel="layer l", ylabel="q_l* (solid), q_l* / sqrt(q_l^aa q_l^bb) (dashed)",
+           title="replica overlap at t*")
     ax.legend(fontsize=7)
     fig.tight_layout()
     return fig
@@ -101,19 +109,21 @@ def xi_fit_table(xi: pd.DataFrame) -> pd.DataFrame:
 
 
 def plot_phase_diagram(layers: pd.DataFrame, xi: pd.DataFrame, fit: pd.DataFrame) -> plt.Figure:
-    """ln alpha vs l coloured by q_l* with the q_l* = 1/e contour, and xi_s(ln alpha) with its fit (Fig. 1b).
+    """ln alpha vs l coloured by q_l* and by the self-normalised q_l*, each with its 1/e contour and
+    the collapsed layers crossed, and xi_s(ln alpha) with its fit (Fig. 1b).
 
-    Runs sharing a ln alpha (seeds) are averaged. The fit's band is +-1 standard error of the
-    line, sqrt(s^2 (1/n + (x - mean x)^2 / Sxx)) with s^2 = slope_stderr^2 Sxx.
+    Runs sharing a ln alpha (seeds) are averaged; a cell is crossed where at least half of them
+    call the layer collapsed. The fit's band is +-1 standard error of the line,
+    sqrt(s^2 (1/n + (x - mean x)^2 / Sxx)) with s^2 = slope_stderr^2 Sxx.
     """
-    grid = layers.groupby([layers.ln_alpha.round(6), "layer"]).q_star.mean().unstack("layer").sort_index()
-    x, l = grid.index.to_numpy(), grid.columns.to_numpy()
-    fig, (ax_p, ax_x) = plt.subplots(1, 2, figsize=(11, 4.2))
-    mesh = ax_p.pcolormesh(_edges(x), _edges(l.astype(float)), grid.to_numpy().T, cmap="viridis_r", vmin=0, vmax=1)
-    if x.size >= 2 and l.size >= 2:
-        ax_p.contour(x, l, grid.to_numpy().T, levels=[INV_E], colors="r", linewidths=1.5)
-    fig.colorbar(mesh, ax=ax_p, label="q_l*")
-    ax_p.set(xlabel=r"$\ln \alpha$", ylabel="layer l", title="phase diagram (red: q_l* = 1/e)")
+    cells = layers.assign(ln_alpha=layers.ln_alpha.round(6), collapsed=(layers.phase == "collapsed").astype(float))
+    if "q_star_normalised" not in cells:  # a layers.csv without the column
+        cells["q_star_normalised"] = np.nan
+    cells = cells.groupby(["ln_alpha", "layer"])[["q_star", "q_star_normalised", "collapsed"]].mean()
+    x = np.sort(cells.index.get_level_values(0).unique().to_numpy())
+    fig, (ax_p, ax_n, ax_x) = plt.subplots(1, 3, figsize=(15, 4.2))
+    for ax, column, name in ((ax_p, "q_star", "q_l*"), (ax_n, "q_star_normalised", "q_l* / sqrt(q_l^aa q_l^bb)")):
+        _phase_panel(fig, ax, cells, column, name)
     ax_x.plot(xi.ln_alpha, xi.xi_s, "o", color="k", label=r"$\xi_s$ per run")
     f = fit.iloc[0]
     line = np.linspace(x.min(), x.max(), 50)
@@ -129,6 +139,22 @@ def plot_phase_diagram(layers: pd.DataFrame, xi: pd.DataFrame, fit: pd.DataFrame
     ax_x.legend(fontsize=7)
     fig.tight_layout()
     return fig
+
+
+def _phase_panel(fig: plt.Figure, ax: plt.Axes, cells: pd.DataFrame, column: str, name: str) -> None:
+    """One (ln alpha, l) map of `column` with its 1/e contour, collapsed cells crossed."""
+    grid = cells[column].unstack("layer").sort_index()
+    x, l = grid.index.to_numpy(), grid.columns.to_numpy()
+    values = np.ma.masked_invalid(grid.to_numpy(dtype=float).T)
+    mesh = ax.pcolormesh(_edges(x), _edges(l.astype(float)), values, cmap="viridis_r", vmin=0, vmax=1)
+    if x.size >= 2 and l.size >= 2 and values.count() == values.size:
+        ax.contour(x, l, values, levels=[INV_E], colors="r", linewidths=1.5)
+    crossed = cells[cells.collapsed >= 0.5].index.to_frame(index=False)
+    if not crossed.empty:
+        ax.plot(crossed.ln_alpha, crossed.layer, "X", ms=8, mfc="w", mec="k", ls="none", label="collapsed")
+        ax.legend(fontsize=7)
+    fig.colorbar(mesh, ax=ax, label=name)
+    ax.set(xlabel=r"$\ln \alpha$", ylabel="layer l", title=f"{name} (red: 1/e)")
 
 
 def _edges(centres: np.ndarray) -> np.ndarray:

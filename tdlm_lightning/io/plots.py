@@ -40,10 +40,8 @@ def plot_training(frame: pd.DataFrame) -> plt.Figure:
     return fig
 
 
-def plot_layer_curves(frame: pd.DataFrame, quantity: str, t_w: float) -> plt.Figure:
-    """One correlation (c, C, q, Q, q_test) against t for every layer at one t_w (Fig. 3a,c; S4)."""
-    rows = _rows(frame, quantity)
-    rows = rows[rows.t_w == t_w]
+def _layer_figure(rows: pd.DataFrame, **labels: str) -> plt.Figure:
+    """One line per layer (layer 0 as the dashed global mean) against log t, with the 1/e line."""
     fig, ax = plt.subplots(figsize=(5.5, 4))
     cmap = plt.get_cmap("viridis")
     layers = sorted(l for l in rows.layer.unique() if l > 0)
@@ -54,10 +52,24 @@ def plot_layer_curves(frame: pd.DataFrame, quantity: str, t_w: float) -> plt.Fig
     ax.plot(glob.t, glob["mean"], color="k", lw=2, ls="--", label="global")
     ax.axhline(INV_E, color="r", lw=0.6, ls=":", label="1/e")
     ax.set_xscale("log")
-    ax.set(xlabel="t - t_w (MD time)", ylabel=f"{quantity}_l(t, t_w)", title=f"{quantity}, t_w = {t_w:g}")
+    ax.set(**labels)
     ax.legend(fontsize=6, ncol=2)
     fig.tight_layout()
     return fig
+
+
+def plot_layer_curves(frame: pd.DataFrame, quantity: str, t_w: float) -> plt.Figure:
+    """One correlation (c, C, q, Q, q_test) against t for every layer at one t_w (Fig. 3a,c; S4)."""
+    rows = _rows(frame, quantity)
+    return _layer_figure(rows[rows.t_w == t_w], xlabel="t - t_w (MD time)", ylabel=f"{quantity}_l(t, t_w)",
+                         title=f"{quantity}, t_w = {t_w:g}")
+
+
+def plot_mean_square(frame: pd.DataFrame) -> plt.Figure:
+    """<S_l^2>(t) of every hidden layer from t = 0: below 1/e a layer has collapsed, and its q_l* < 1/e
+    whatever its dynamics."""
+    return _layer_figure(_rows(frame, "S2"), xlabel="t (MD time)", ylabel="<S_l^2>(t)",
+                         title="mean square of the spins (collapsed below 1/e)")
 
 
 def plot_aging(frame: pd.DataFrame, quantity: str, layer: int = 0) -> plt.Figure:
@@ -75,15 +87,28 @@ def plot_aging(frame: pd.DataFrame, quantity: str, layer: int = 0) -> plt.Figure
     return fig
 
 
+def _mark_collapsed(ax: plt.Axes, layers: pd.DataFrame) -> None:
+    """Shade the layers whose `phase` is "collapsed" (<S_l^2>(t*) below the collapse threshold)."""
+    if "phase" not in layers:
+        return
+    for k, layer in enumerate(layers.layer[layers.phase == "collapsed"]):
+        ax.axvspan(layer - 0.5, layer + 0.5, color="0.85", zorder=0, label="collapsed" if k == 0 else None)
+
+
 def plot_q_profile(layers: pd.DataFrame) -> plt.Figure:
-    """q_l* against l with the 1/e liquid/solid line, and the test-time overlaps (Fig. 3d)."""
+    """q_l* (raw and self-normalised) against l with the 1/e line, <S_l^2>(t*), the test-time
+    overlaps (Fig. 3d), and the collapsed layers shaded."""
     fig, ax = plt.subplots(figsize=(5, 4))
+    _mark_collapsed(ax, layers)
     ax.errorbar(layers.layer, layers.q_star, yerr=layers.q_star_sem.fillna(0), marker="o", label="q_l* (training)")
-    if "q_test_star" in layers and layers.q_test_star.notna().any():
-        ax.errorbar(layers.layer, layers.q_test_star, yerr=layers.q_test_star_sem.fillna(0), marker="s",
-                    label="test-time representations")
+    for column, style, label in (("q_star_normalised", dict(marker="o", mfc="none", ls="--"),
+                                  "q_l* / sqrt(q_l^aa q_l^bb)"),
+                                 ("s2_star", dict(marker="^", ls=":", color="0.4"), "<S_l^2>(t*)"),
+                                 ("q_test_star", dict(marker="s"), "test-time representations")):
+        if column in layers and layers[column].notna().any():
+            ax.errorbar(layers.layer, layers[column], yerr=layers[f"{column}_sem"].fillna(0), label=label, **style)
     ax.axhline(INV_E, color="r", ls="--", lw=0.8, label="1/e")
-    ax.set(xlabel="layer l", ylabel="q_l*", title="liquid (< 1/e) and solid layers")
+    ax.set(xlabel="layer l", ylabel="value at t*", title="liquid (q_l* < 1/e), solid and collapsed layers")
     ax.legend(fontsize=7)
     fig.tight_layout()
     return fig

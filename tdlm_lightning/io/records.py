@@ -1,7 +1,7 @@
 """The run's tidy table: one row per quantity, layer, waiting time and measurement time.
 
 Columns (all runs, all observers):
-    quantity  name, e.g. "energy", "energy_ratio", "test_accuracy_sign", "c", "Q"
+    quantity  name, e.g. "energy", "energy_ratio", "test_accuracy_sign", "S2", "c", "Q"
     layer     1..L for per-layer values; 0 for the total (energies) or the global average
               over layers (correlations); 0 also for quantities without a layer
     t_w       waiting time in MD time (0 for quantities measured from t = 0)

@@ -2,7 +2,7 @@
 
     run.json                     config, storage ratio and step count; the summary once finished
     metrics.csv                  the tidy table of every measurement (`tdlm_lightning.io.records`)
-    layers.csv                   q_l*, its phase and the test-time overlaps per hidden layer
+    layers.csv                   q_l* (raw, self-normalised), <S_l^2>, phase, test-time overlap per hidden layer
     relaxation.csv               tau_l^c, tau_l^C per waiting time
     overlaps.npz                 replica overlap matrices (`lightning.callbacks.correlations`)
     figures/                     end-of-run PNG figures

@@ -47,7 +47,7 @@ def resolve(requested: str, device: torch.device | str) -> Backend:
         build.load()
     except build.KernelBuildError as error:
         if requested == "native":
-            raise
+            raise build.KernelBuildError(f"machine.backend=native: {error}") from error
         return Backend("torch", f"auto: {error}")
     origin = "requested" if requested == "native" else "auto: the compiled kernels built for this CPU"
     return Backend("native", f"{origin} ({build.cpu_description()})")

@@ -11,7 +11,9 @@ feature flags, so nodes of different kinds that share a home directory keep a bu
 from __future__ import annotations
 
 import hashlib
+import os
 import platform
+import shutil
 from functools import lru_cache
 from pathlib import Path
 
@@ -76,12 +78,24 @@ def _sources_digest() -> str:
     return digest.hexdigest()[:10]
 
 
+def _put_ninja_on_path() -> None:
+    """torch's cpp_extension runs `ninja` from PATH; the `ninja` package installs it beside the
+    interpreter, which is not on PATH when the venv is not activated."""
+    if shutil.which("ninja") is None:
+        try:
+            import ninja
+        except ImportError:
+            return
+        os.environ["PATH"] = ninja.BIN_DIR + os.pathsep + os.environ.get("PATH", "")
+
+
 @lru_cache(maxsize=1)
 def load() -> None:
     """Build (first time only) and load the kernels, registering ``torch.ops.tdlm``; raises
     `KernelBuildError` with the compiler's message when that fails."""
     from torch.utils import cpp_extension
 
+    _put_ninja_on_path()
     cpu = hashlib.sha256(_cpu_flags().encode()).hexdigest()[:8]
     name = f"tdlm_kernels_{platform.machine().lower()}_{cpu}_{_sources_digest()}"
     try:

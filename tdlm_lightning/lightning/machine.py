@@ -344,6 +344,11 @@ class ThermalMachine(L.LightningModule):
         if meta["n_replicas"] != self.n_replicas:
             # Grow to the checkpoint's replica layout before its tensors (and velocities) are copied in.
             self.spawn_replicas(meta["n_replicas"], resample_velocities=False)
+        saved_spins = checkpoint.get("state_dict", {}).get("S")
+        if saved_spins is not None and saved_spins.shape != self.S.shape:
+            raise ValueError(f"the checkpoint's spins S have shape {list(saved_spins.shape)}, this machine's "
+                             f"{list(self.S.shape)} ([L-1, R, N, M], neuron-major); a checkpoint of another layout "
+                             "cannot be continued")
         for key, path in self.force_paths().items():
             saved_path = meta.get(key)
             if saved_path is not None and saved_path != path:

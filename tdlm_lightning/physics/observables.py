@@ -6,7 +6,8 @@ every function below takes one layer (any trailing shape) unless it says otherwi
 
 The definitions are the paper's, without self-normalisation: every correlation is a plain
 mean of products over the D non-replica elements, (1/D) sum_k x_k y_k, so c_l(0, t_w) is the
-mean square <S^2> of the t_w snapshot, not 1. Global quantities (c, C, q, Q) are the plain mean
+mean square <S^2> of the t_w snapshot, not 1. `mean_square` and `normalised_overlap` give the
+size of the spins and the size-free overlap, which tell a collapsed layer from a liquid one. Global quantities (c, C, q, Q) are the plain mean
 over layers (`global_average`): hidden layers 1..L-1 for spins, layers 1..L for weights.
 
 Sums over D are accumulated in float64 whatever the input dtype (D = M*N reaches ~1e5, where
@@ -62,6 +63,15 @@ def auto_correlation(x: Tensor, x_ref: Tensor) -> Tensor:
     return products.sum(dim=1, dtype=torch.float64).div_(products.shape[1]).to(x.dtype)
 
 
+def mean_square(x: Tensor) -> Tensor:
+    """Per-replica mean square (1/D) sum_k x_k^2, [R]: <S_l^2>, the diagonal q_l^{aa} of the overlaps.
+
+    A layer whose mean square is small has small overlaps whatever its dynamics, since
+    |q_l^{ab}| <= sqrt(q_l^{aa} q_l^{bb}); this is what tells a collapsed layer from a liquid one.
+    """
+    return auto_correlation(x, x)
+
+
 def overlap_matrix(x: Tensor) -> Tensor:
     """Replica overlaps (1/D) x_a . x_b for all pairs, [R, R]: q_l^{ab} for spins, Q_l^{ab} for weights.
 
@@ -77,6 +87,21 @@ def overlap_matrix(x: Tensor) -> Tensor:
     for block in flat.split(_OVERLAP_BLOCK, dim=1):
         total += block @ block.T
     return total.div_(flat.shape[1]).to(x.dtype)
+
+
+def normalised_overlap(overlap: Tensor) -> Tensor:
+    """The self-normalised overlaps q^{ab} / sqrt(q^{aa} q^{bb}) of an [..., R, R] overlap matrix.
+
+    The cosine of the angle between replicas a and b: 1 for identical replicas, |value| <= 1,
+    and blind to the size of the spins (NaN where a replica is exactly zero). Computed in
+    float64, returned in the input dtype.
+    """
+    if overlap.dim() < 2 or overlap.shape[-1] != overlap.shape[-2]:
+        raise ValueError(f"overlap must be a square [..., R, R] matrix, got shape {tuple(overlap.shape)}")
+    q = overlap.double()
+    norm = q.diagonal(dim1=-2, dim2=-1).sqrt()
+    scale = norm.unsqueeze(-1) * norm.unsqueeze(-2)
+    return torch.where(scale > 0, q / scale, torch.full_like(q, float("nan"))).to(overlap.dtype)
 
 
 def within_sample_pairs(overlap: Tensor, n_samples: int, n_replicas: int) -> Tensor:

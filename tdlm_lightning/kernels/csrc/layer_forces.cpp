@@ -22,7 +22,7 @@ namespace tdlm {
 namespace {
 
 constexpr int64_t V = 8;       // images per register block, and partial sums per reduction
-constexpr int64_t B = 5;       // neurons per register block
+constexpr int64_t B = 10;      // neurons per register block (the paper's width fills one)
 
 // acc[t] += a[j + t] * b[j + t] over j = 0, V, ... < n (a fixed order for every n).
 template <typename T, typename Acc>

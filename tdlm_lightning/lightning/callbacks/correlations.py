@@ -35,6 +35,7 @@ from tdlm_lightning.physics.feedforward import forward
 from tdlm_lightning.physics.observables import (
     auto_correlation,
     global_average,
+    normalised_overlap,
     overlap_matrix,
     sample_of_replica,
     within_sample_pair_mean,
@@ -43,7 +44,7 @@ from tdlm_lightning.physics.state import REPLICA_DIM, TdlmState
 
 
 class CorrelationMonitor(ClockedObserver):
-    """Snapshots at each t_w; c, C after every t_w; q, Q, q_test and overlap matrices after the spawn."""
+    """Snapshots at each t_w; c, C after every t_w; q, q_normalised, Q, q_test, overlap matrices after the spawn."""
 
     def __init__(self, recorder: RunRecorder, points_per_decade: float, waiting: Mapping[float, int],
                  spawn_t_w: float | None = None, overlap_steps: Sequence[int] = (), test_overlaps: bool = True) -> None:
@@ -116,23 +117,29 @@ class CorrelationMonitor(ClockedObserver):
         if self.test_overlaps:
             groups["q_test"] = forward(machine.state, machine.test_images, "sign")[0]
         t = elapsed(machine, self.t_w_steps[self.spawn_t_w])
-        n_s, n_r = machine.n_samples, machine.n_replicas
         for quantity, layers in groups.items():
             matrices = torch.stack([overlap_matrix(x) for x in layers])
-            stats = [within_sample_pair_mean(m, n_s, n_r)[:2] for m in (global_average(matrices.movedim(0, -1)),
-                                                                          *matrices)]
-            stats = torch.tensor([[float(m), float(s)] for m, s in stats])
-            for layer, (mean, sem) in enumerate(stats.tolist()):
-                tag = f"{quantity}/tw={self.spawn_t_w:g}/{'global' if layer == 0 else f'l{layer:02d}'}"
-                self.recorder.record(tag, quantity, layer, self.spawn_t_w, t, machine.md_step, mean, sem, n_s)
-                if t > 0:
-                    self.recorder.log_scalar(f"aging_{tag}", mean, log_time_index(t))
+            self._pair_means(machine, quantity, t, matrices)
+            if quantity == "q":
+                self._pair_means(machine, "q_normalised", t, normalised_overlap(matrices))
             if keep:
                 self.matrices[quantity].append(matrices.cpu())
         if keep:
             self.matrices["t"].append(t)
             self.matrices["step"].append(machine.md_step)
             self._write_overlaps(machine)
+
+    def _pair_means(self, machine: L.LightningModule, quantity: str, t: float, matrices: Tensor) -> None:
+        """Rows of the a < b within-sample means of [layers, R, R] overlaps, and their global average."""
+        n_s, n_r = machine.n_samples, machine.n_replicas
+        stats = [within_sample_pair_mean(m, n_s, n_r)[:2] for m in (global_average(matrices.movedim(0, -1)),
+                                                                      *matrices)]
+        stats = torch.tensor([[float(m), float(s)] for m, s in stats])
+        for layer, (mean, sem) in enumerate(stats.tolist()):
+            tag = f"{quantity}/tw={self.spawn_t_w:g}/{'global' if layer == 0 else f'l{layer:02d}'}"
+            self.recorder.record(tag, quantity, layer, self.spawn_t_w, t, machine.md_step, mean, sem, n_s)
+            if t > 0:
+                self.recorder.log_scalar(f"aging_{tag}", mean, log_time_index(t))
 
     def _write_overlaps(self, machine: L.LightningModule) -> None:
         arrays = {k: torch.stack(v).numpy() if isinstance(v[0], Tensor) else np.asarray(v)

@@ -7,11 +7,11 @@ import matplotlib.pyplot as plt
 
 from tdlm_lightning.analysis.run_summary import layer_profile
 from tdlm_lightning.lightning.callbacks.recorder import RunRecorder
-from tdlm_lightning.io.plots import plot_aging, plot_layer_curves, plot_q_profile, plot_training
+from tdlm_lightning.io.plots import plot_aging, plot_layer_curves, plot_mean_square, plot_q_profile, plot_training
 
 
 class RunFigures(L.Callback):
-    """Draws the training curves, the per-layer correlations, the aging curves and q_l*."""
+    """Draws the training curves, <S_l^2>(t), the per-layer correlations, the aging curves and q_l*."""
 
     def __init__(self, recorder: RunRecorder, spawn_t_w: float | None = None) -> None:
         self.recorder = recorder
@@ -21,13 +21,15 @@ class RunFigures(L.Callback):
         frame = self.recorder.table.frame()
         figures = {"training": plot_training(frame)}
         measured = set(frame.quantity)
+        if "S2" in measured:
+            figures["S2_layers"] = plot_mean_square(frame)
         for quantity in ("c", "C"):
             if quantity in measured:
                 for t_w in sorted(frame[frame.quantity == quantity].t_w.unique()):
                     figures[f"{quantity}_layers_tw{t_w:g}"] = plot_layer_curves(frame, quantity, t_w)
                 figures[f"{quantity}_aging"] = plot_aging(frame, quantity)
         if self.spawn_t_w is not None and "q" in measured:
-            for quantity in ("q", "Q"):
+            for quantity in ("q", "q_normalised", "Q"):
                 figures[f"{quantity}_layers_tw{self.spawn_t_w:g}"] = plot_layer_curves(frame, quantity,
                                                                                         self.spawn_t_w)
             figures["q_star_profile"] = plot_q_profile(layer_profile(frame, self.spawn_t_w))

@@ -1,4 +1,4 @@
-"""Energies, kinetic temperature and accuracies on a log-spaced clock from t = 0."""
+"""Energies, kinetic temperature, accuracies and the spins' mean square on a log-spaced clock from t = 0."""
 
 from __future__ import annotations
 
@@ -8,10 +8,12 @@ import torch
 from tdlm_lightning.lightning.callbacks.clocked import ClockedObserver
 from tdlm_lightning.lightning.callbacks.recorder import RunRecorder
 from tdlm_lightning.md.clock import EventClock, log_spaced_steps
+from tdlm_lightning.physics.observables import global_average, mean_square
 
 
 class TrainingMonitor(ClockedObserver):
-    """Measures E_l(t), E_l(t)/E_l(0) (per layer and total), T_kin and A(t) of both test networks.
+    """Measures E_l(t), E_l(t)/E_l(0) (per layer and total), T_kin, A(t) of both test networks and
+    the mean square <S_l^2>(t) of every hidden layer (quantity "S2", layer 0 = mean over layers).
 
     Measurement steps: 0, then `points_per_decade` log-spaced steps per decade, and the final
     step. Energies come from the forces already computed for the next MD step (no extra cost).
@@ -50,3 +52,7 @@ class TrainingMonitor(ClockedObserver):
             for activation, acc in machine.accuracies(split).items():
                 name = f"{split}_accuracy_{activation}"
                 rec.record_replicas(machine, name, acc.unsqueeze(1), [0], {0: f"accuracy/{split}_{activation}"})
+        squares = [mean_square(s) for s in machine.state.spin_layers()]  # hidden layers 1..L-1
+        hidden = list(range(depth))  # 0 = mean over the hidden layers
+        rec.record_replicas(machine, "S2", torch.stack([global_average(squares), *squares], dim=1), hidden,
+                            {l: f"S2/{'global' if l == 0 else f'l{l:02d}'}" for l in hidden})
