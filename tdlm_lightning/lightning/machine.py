@@ -236,22 +236,22 @@ class ThermalMachine(L.LightningModule):
         """The instantaneous kinetic kT of all degrees of freedom (a 0-dim tensor)."""
         return self.integrator.kinetic_temperature()
 
+    def _set_grads(self, grads: TdlmState) -> None:
+        """dH/dx as the parameters' .grad (the force buffers persist: usually already in place)."""
+        for p, g in zip((self.S, self.J_in, self.J_mid, self.J_out), grads):
+            if p.grad is not g:
+                p.grad = g
+
     def _run_steps(self, n_steps: int, optimizer: torch.optim.Optimizer) -> None:
         """n_steps MD steps, each forces then update, with no bookkeeping (what a CUDA graph captures)."""
-        params = (self.S, self.J_in, self.J_mid, self.J_out)
         forces = self.force_field()
         for _ in range(n_steps):
-            _, grads = forces(self.state)
-            for p, g in zip(params, grads):
-                if p.grad is not g:  # the force buffers persist: usually already in place
-                    p.grad = g
+            self._set_grads(forces(self.state)[1])
             optimizer.step()
 
     def _eager_step(self, optimizer: Any) -> None:
         """One MD step from the cached forces (observers usually computed them)."""
-        for p, g in zip((self.S, self.J_in, self.J_mid, self.J_out), self.forces()[1]):
-            if p.grad is not g:
-                p.grad = g
+        self._set_grads(self.forces()[1])
         optimizer.step()
         self.md_step += 1
 

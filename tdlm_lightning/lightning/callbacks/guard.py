@@ -73,8 +73,8 @@ class DivergenceGuard(L.Callback):
         self._check_temperature(trainer, machine, names)
 
     def _check_temperature(self, trainer: L.Trainer, machine: L.LightningModule, names: dict[str, list[str]]) -> None:
-        optimizer = trainer.optimizers[0]
-        kinetic = float(optimizer.kinetic_temperature())
+        optimizer = machine.integrator
+        kinetic = float(machine.kinetic_temperature())
         low, high = self.kinetic_temperature_min, self._upper_bound(machine)
         if low <= kinetic <= high and math.isfinite(kinetic):
             self.out_of_band_since = None

@@ -44,7 +44,7 @@ class TrainingMonitor(ClockedObserver):
         rec.record_replicas(machine, "energy_ratio", torch.cat([total_ratio, ratio], 1), layers,
                             layer_tags("energy_ratio"))
         t = machine.time
-        kinetic = float(trainer.optimizers[0].kinetic_temperature())
+        kinetic = float(machine.kinetic_temperature())
         rec.record("dynamics/kinetic_temperature", "kinetic_temperature", 0, 0.0, t, machine.md_step,
                    kinetic, float("nan"), 1)
         rec.record("dynamics/time", "time", 0, 0.0, t, machine.md_step, t, float("nan"), 1)
