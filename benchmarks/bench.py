@@ -29,6 +29,7 @@ import torch
 from torch import Tensor, nn
 
 from tdlm_lightning.data import BinaryMnist, load_binary_mnist
+from tdlm_lightning.kernels.backend import BACKENDS
 from tdlm_lightning.kernels.build import cpu_description
 from tdlm_lightning.lightning.cuda_graph import WARMUP_STEPS, GraphedSteps
 from tdlm_lightning.lightning.machine import DTYPES, WALLS, ThermalMachine
@@ -200,7 +201,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--replicas", type=int, default=8, help="replicas integrated together")
     parser.add_argument("--dtype", choices=sorted(DTYPES), default="float32")
     parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
-    parser.add_argument("--backend", choices=("auto", "torch", "native"), default="auto", help="machine.backend")
+    parser.add_argument("--backend", choices=BACKENDS, default="auto", help="machine.backend")
     parser.add_argument("--images", choices=("mnist", "random"), default="mnist", help="embedded 0/1 images or random")
     parser.add_argument("--steps", type=int, default=2000, help="MD steps timed for (b) and (c)")
     parser.add_argument("--naive-steps", type=int, default=10, help="MD steps timed for (a)")

@@ -10,7 +10,7 @@ multiply-add on CPU, and the compiled step uses fma exactly there.
 The thermostat's noise term is ``noise``: None (damping only, for a zero noise std), one tensor
 per parameter already scaled by the std (consumed: the multi-tensor step writes into it), or a
 `PhiloxNoise` (values of the counter-based stream, made in the compiled step or by the compiled
-fill; CPU only).
+fill: the CPU kernels, or the Triton kernels on CUDA).
 """
 
 from __future__ import annotations

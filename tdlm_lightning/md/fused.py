@@ -1,9 +1,12 @@
-"""The compiled one-pass Langevin step and the philox noise stream: ``torch.ops.tdlm`` ops from
-``kernels/csrc/langevin_step.cpp``, built with the other kernels by `tdlm_lightning.kernels.build`.
+"""The compiled one-pass Langevin step and the philox noise stream, on CPU and on CUDA.
 
-The eager step is a dozen torch kernels, each a full pass over the state through memory; the
-compiled step does the same operations element by element in one pass, rounding as torch does,
-so it gives the eager step's numbers bit for bit (tests/test_fused_step.py checks that).
+On CPU they are ``torch.ops.tdlm`` ops from ``kernels/csrc/langevin_step.cpp``, built with the
+other kernels by `tdlm_lightning.kernels.build`; on CUDA (and on CPU tensors under
+``TRITON_INTERPRET=1``) the Triton kernels of `tdlm_lightning.kernels.triton_step`
+(``torch.ops.tdlm_triton``). The eager step is a dozen torch kernels, each a full pass over the
+state through memory; the compiled step does the same operations element by element in one
+pass, rounding as torch's CPU kernels do, so it gives the eager CPU step's numbers bit for bit
+(tests/test_fused_step.py, tests/test_triton_step.py), with the same noise stream on both.
 """
 
 from __future__ import annotations
@@ -13,17 +16,22 @@ from functools import lru_cache
 import torch
 from torch import Tensor
 
-from tdlm_lightning.kernels import build
+from tdlm_lightning.kernels import build, triton_support
+from tdlm_lightning.md.walls import interior
 
-__all__ = ["DTYPES", "available", "langevin_step_", "philox_normal_", "philox_words", "problem"]
+__all__ = ["DTYPES", "available", "implementation", "langevin_step_", "philox_normal_", "philox_words", "problem"]
 
 DTYPES = (torch.float32, torch.float64)
 OPS = ("langevin_step_", "philox_normal_", "philox_words")
 
 
+def implementation(device: torch.device | str) -> str:
+    """Which kernels serve tensors on ``device``: "triton" on CUDA and under TRITON_INTERPRET=1, else "native"."""
+    return "native" if torch.device(device).type == "cpu" and not triton_support.interpreted() else "triton"
+
+
 @lru_cache(maxsize=1)
-def problem() -> str | None:
-    """Why the compiled ops cannot run here (the build's error), or None when they can."""
+def _native_problem() -> str | None:
     try:
         build.load()
     except build.KernelBuildError as error:
@@ -32,29 +40,66 @@ def problem() -> str | None:
     return f"the kernels built but lack torch.ops.tdlm.{missing[0]}" if missing else None
 
 
-def available() -> bool:
-    """Whether the compiled ops are built and loaded (building them the first time)."""
-    return problem() is None
+def problem(device: torch.device | str = "cpu") -> str | None:
+    """Why the compiled ops cannot run on ``device`` (the build's error, no triton), or None when they can."""
+    if implementation(device) == "native":
+        return _native_problem()
+    return triton_support.problem(device)
+
+
+def available(device: torch.device | str = "cpu") -> bool:
+    """Whether the compiled ops run on ``device`` (building the CPU ones the first time)."""
+    return problem(device) is None
+
+
+@lru_cache(maxsize=256)
+def _coefficients(kick: float, drift: float, damping: float, std: float, bounds: tuple[float, float] | None,
+                  dtype: torch.dtype, device: torch.device) -> Tensor:
+    """The Triton step's coefficients in the tensors' precision, as the CPU op derives them."""
+    low, high = (0.0, 1.0) if bounds is None else bounds
+    lo_in, hi_in = interior(low, high, dtype)
+    values = [kick, drift, damping, std, low, high, lo_in, hi_in, 0.5 / (high - low), -2.0 * (high - low)]
+    return torch.tensor(values, dtype=dtype, device=device)
 
 
 def langevin_step_(x: Tensor, v: Tensor, grad: Tensor, *, scheme: str, kick: float, drift: float,
                    damping: float, noise: Tensor | None = None, philox: tuple[int, int, int, int] | None = None,
                    noise_std: float = 0.0, bounds: tuple[float, float] | None = None) -> None:
-    """x, v <- one step in place (flat contiguous CPU float32/64 tensors alike).
+    """x, v <- one step in place (flat contiguous float32/64 tensors alike, on CPU or CUDA).
 
     kick = -dt/m, drift = the length of each drift (dt/2 for baoa, dt for paper), damping the
     thermostat's factor on v. The noise term is ``noise`` (already scaled), or values ``first``
     on of the philox stream's step ``counter`` times ``noise_std`` with ``philox`` = (key0, key1,
     counter, first), or none (damping only).
     """
-    torch.ops.tdlm.langevin_step_(x, v, grad, scheme=scheme, kick=kick, drift=drift, damping=damping, noise=noise,
-                                  philox=None if philox is None else list(philox), noise_std=noise_std,
-                                  bounds=None if bounds is None else list(bounds))
+    if implementation(x.device) == "native":
+        torch.ops.tdlm.langevin_step_(x, v, grad, scheme=scheme, kick=kick, drift=drift, damping=damping, noise=noise,
+                                      philox=None if philox is None else list(philox), noise_std=noise_std,
+                                      bounds=None if bounds is None else list(bounds))
+        return
+    if scheme not in ("baoa", "paper"):
+        raise RuntimeError(f"langevin_step_: scheme must be 'baoa' or 'paper', got {scheme!r}")
+    if x.numel() and x.data_ptr() == v.data_ptr():
+        raise RuntimeError("langevin_step_: x and v must not share memory")
+    if bounds is not None and not (bounds[0] < bounds[1]):
+        raise RuntimeError(f"langevin_step_: bounds must be [low, high] with low < high, got {bounds}")
+    key0, key1, counter, first = (0, 0, 0, 0) if philox is None else philox
+    if not (0 <= key0 < 2**32 and 0 <= key1 < 2**32 and counter >= 0 and first >= 0):
+        raise RuntimeError(f"langevin_step_: philox key words must be 32-bit, counter and first >= 0, got {philox}")
+    coefficients = _coefficients(kick, drift, damping, noise_std, bounds, x.dtype, x.device)
+    triton_support.kernels()
+    torch.ops.tdlm_triton.langevin_step_(x, v, grad, noise, coefficients, key0, key1, counter, first,
+                                         scheme == "paper", bounds is not None, philox is not None, damping != 1.0)
 
 
 def philox_normal_(out: Tensor, first: int, counter: int, key: tuple[int, int], std: float = 1.0) -> Tensor:
-    """out (contiguous CPU float32/64) <- values first .. of the philox stream's step ``counter``, times std."""
-    return torch.ops.tdlm.philox_normal_(out, first, counter, key[0], key[1], std)
+    """out (contiguous float32/64) <- values first .. of the philox stream's step ``counter``, times std."""
+    if implementation(out.device) == "native":
+        return torch.ops.tdlm.philox_normal_(out, first, counter, key[0], key[1], std)
+    triton_support.kernels()
+    std_tensor = torch.tensor([std], dtype=out.dtype, device=out.device)
+    torch.ops.tdlm_triton.philox_normal_(out, std_tensor, first, counter, key[0], key[1])
+    return out
 
 
 def philox_words(block: int, counter: int, key: tuple[int, int]) -> tuple[int, int, int, int]:
