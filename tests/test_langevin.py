@@ -253,7 +253,7 @@ def test_philox_is_the_default_of_the_fused_step_and_a_philox_state_needs_the_ke
     assert "noise_stream" in opt.state_dict()
     _steps(opt, params, 3)
     state = copy.deepcopy(opt.state_dict())
-    monkeypatch.setattr(fused, "problem", lambda: "no compiler here")  # as where the kernels do not build
+    monkeypatch.setattr(fused, "problem", lambda device: "no compiler here")  # as where the kernels do not build
     fresh, _ = _two_group_setup(torch.float64, fused_step=None)
     assert not fresh.fused and fresh.noise_stream == "torch"
     with pytest.raises(ValueError, match="'philox' noise stream.*no compiler here"):

@@ -9,7 +9,7 @@ from dataclasses import dataclass
 from functools import cached_property
 from typing import Any
 
-__all__ = ["KEYS", "SCHEMES", "Hyper", "fingerprint", "parse"]
+__all__ = ["KEYS", "SCHEMES", "Hyper", "fingerprint", "parse", "real_number"]
 
 SCHEMES = ("baoa", "paper")
 KEYS = ("dt", "temperature", "friction", "mass", "bounds", "scheme")
@@ -57,7 +57,8 @@ class Hyper:
         return self.dt / 2 if self.scheme == "baoa" else self.dt
 
 
-def _real(value: Any, key: str) -> float:
+def real_number(value: Any, key: str) -> float:
+    """``value`` as a float; a ValueError naming ``key`` unless it is a finite real number."""
     if isinstance(value, bool) or not isinstance(value, numbers.Real) or not math.isfinite(value):
         raise ValueError(f"{key} must be a finite real number, got {value!r}")
     return float(value)
@@ -65,16 +66,16 @@ def _real(value: Any, key: str) -> float:
 
 def parse(group: dict[str, Any]) -> Hyper:
     """Validate the step's keys of a param group (or of keyword arguments); errors name the key."""
-    dt = _real(group["dt"], "dt")
+    dt = real_number(group["dt"], "dt")
     if dt <= 0:
         raise ValueError(f"dt must be > 0, got {dt!r}")
-    temperature = _real(group["temperature"], "temperature")
+    temperature = real_number(group["temperature"], "temperature")
     if temperature < 0:
         raise ValueError(f"temperature must be >= 0, got {temperature!r}")
-    friction = _real(group["friction"], "friction")
+    friction = real_number(group["friction"], "friction")
     if friction < 0:
         raise ValueError(f"friction must be >= 0, got {friction!r}")
-    mass = _real(group["mass"], "mass")
+    mass = real_number(group["mass"], "mass")
     if mass <= 0:
         raise ValueError(f"mass must be > 0, got {mass!r}")
     scheme = group["scheme"]

@@ -27,6 +27,7 @@ from tdlm_lightning.md.walls import Scratch
 __all__ = ["INIT_VELOCITIES", "LangevinOptimizer"]
 
 INIT_VELOCITIES = ("maxwell", "zero")
+HYPER_CACHE_SIZE = 64  # distinct validated group values kept
 
 
 def _flag(value: Any, name: str) -> None:
@@ -51,7 +52,7 @@ class LangevinOptimizer(torch.optim.Optimizer):
     With ``bounds=(low, high)`` positions are reflected specularly into the open interval after
     every drift, any number of bounces (:func:`~tdlm_lightning.md.walls.reflect_`). dt,
     temperature, friction, mass, bounds and scheme live in each param group and are re-read at
-    every step (validated whenever they change), so groups may differ and a schedule may change
+    every step (validated whenever they change), so groups may differ and a schedule (`md.schedule`) may change
     them. Parameters whose ``grad`` is None are skipped (position and velocity frozen).
 
     Velocities are ``self.state[p]["velocity"]``, Maxwell-Boltzmann at the group's kT or zero
@@ -60,10 +61,12 @@ class LangevinOptimizer(torch.optim.Optimizer):
     so packed parameters take one update call over their flat span. ``noise`` is the stream of the
     thermostat's noise (`~tdlm_lightning.md.noise`): ``"philox"`` (made inside the compiled step;
     the default where that runs) or ``"torch"`` (``normal_`` on the generator; any device).
-    ``fused=None`` runs the compiled one-pass step where the kernels build and the parameters are
-    CPU float32/64 and the step is not capturable; ``foreach=None`` uses the foreach ops on CUDA.
-    ``capturable`` (default: on CUDA) reads nothing on the host, so that steps can be captured in a
-    CUDA graph (`~tdlm_lightning.lightning.cuda_graph`). All paths give the same numbers.
+    ``fused=None`` runs the compiled one-pass step where it runs (`~tdlm_lightning.md.fused`: the
+    CPU kernels, or the Triton kernels on CUDA) on float32/64 parameters and the step is not
+    capturable; ``foreach=None`` uses the foreach ops on CUDA. ``capturable`` (default: on CUDA,
+    unless ``fused=True`` or ``noise="philox"``) reads nothing on the host, so that steps can be
+    captured in a CUDA graph (`~tdlm_lightning.lightning.cuda_graph`). All paths give the same
+    numbers on CPU.
     """
 
     def __init__(self, params: Iterable[Tensor] | Iterable[dict[str, Any]], dt: float, temperature: float,
@@ -96,7 +99,9 @@ class LangevinOptimizer(torch.optim.Optimizer):
             generator.manual_seed(int(torch.randint(0, 2**62, ()).item()))
         elif generator.device != self._device:
             raise ValueError(f"generator is on {generator.device}, the params on {self._device}")
-        self.capturable = self._device.type == "cuda" if capturable is None else capturable
+        if capturable is None:
+            capturable = self._device.type == "cuda" and not fused and noise != "philox"
+        self.capturable = capturable
         self._foreach = foreach
         self._fused = self._resolve_fused(fused)
         stream = noise or ("philox" if self._fused else "torch")
@@ -111,13 +116,11 @@ class LangevinOptimizer(torch.optim.Optimizer):
             self._init_velocities(group)
 
     def _why_not_compiled(self) -> str | None:
-        """Why the compiled CPU ops (the fused step, the philox stream) cannot serve these params."""
+        """Why the compiled ops (the fused step, the philox stream) cannot serve these params."""
         odd = {str(p.dtype) for group in self.param_groups for p in group["params"] if p.dtype not in fused_op.DTYPES}
-        if self._device.type != "cpu":
-            return f"the params are on {self._device}"
         if self.capturable:
             return "the step is capturable"
-        return f"params of dtype {sorted(odd)[0]}" if odd else fused_op.problem()
+        return f"params of dtype {sorted(odd)[0]}" if odd else fused_op.problem(self._device)
 
     def _resolve_fused(self, wanted: bool | None) -> bool:
         reason = None if wanted is False else self._why_not_compiled()
@@ -129,7 +132,7 @@ class LangevinOptimizer(torch.optim.Optimizer):
         """A clear error where the 'philox' noise stream cannot be made."""
         reason = self._why_not_compiled()
         if reason is not None:
-            raise ValueError(f"{what}, which needs the compiled CPU kernels ({reason})")
+            raise ValueError(f"{what}, which needs the compiled kernels ({reason})")
 
     @property
     def fused(self) -> bool:
@@ -170,6 +173,8 @@ class LangevinOptimizer(torch.optim.Optimizer):
         if hyper is None:
             hyper = parse(group)
             if key is not None:
+                if len(self._hypers) >= HYPER_CACHE_SIZE:  # a temperature schedule makes new values every step
+                    self._hypers.clear()
                 self._hypers[key] = hyper
         return hyper
 

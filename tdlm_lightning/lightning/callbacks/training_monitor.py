@@ -12,8 +12,9 @@ from tdlm_lightning.physics.observables import global_average, mean_square
 
 
 class TrainingMonitor(ClockedObserver):
-    """Measures E_l(t), E_l(t)/E_l(0) (per layer and total), T_kin, A(t) of both test networks and
-    the mean square <S_l^2>(t) of every hidden layer (quantity "S2", layer 0 = mean over layers).
+    """Measures E_l(t), E_l(t)/E_l(0) (per layer and total), T_kin beside the bath's kT (the
+    temperature schedule's), A(t) of both test networks and the mean square <S_l^2>(t) of every
+    hidden layer (quantity "S2", layer 0 = mean over layers).
 
     Measurement steps: 0, then `points_per_decade` log-spaced steps per decade, and the final
     step. Energies come from the forces already computed for the next MD step (no extra cost).
@@ -47,6 +48,8 @@ class TrainingMonitor(ClockedObserver):
         kinetic = float(machine.kinetic_temperature())
         rec.record("dynamics/kinetic_temperature", "kinetic_temperature", 0, 0.0, t, machine.md_step,
                    kinetic, float("nan"), 1)
+        rec.record("dynamics/bath_temperature", "bath_temperature", 0, 0.0, t, machine.md_step,
+                   machine.bath_temperature(), float("nan"), 1)
         rec.record("dynamics/time", "time", 0, 0.0, t, machine.md_step, t, float("nan"), 1)
         for split in ("test", "train"):
             for activation, acc in machine.accuracies(split).items():
