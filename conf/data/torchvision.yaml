@@ -1,4 +1,6 @@
 # Full MNIST from a standard torchvision root on disk (root/MNIST/raw/*-ubyte).
+kind: mnist        # the boundaries are MNIST digits and their labels
+inputs: mnist
 source: torchvision
 root: ${oc.env:MNIST_ROOT,data}
 download: false    # true fetches MNIST into root (never done by the tests)

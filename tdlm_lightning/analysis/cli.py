@@ -17,7 +17,9 @@ from pathlib import Path
 import matplotlib.pyplot as plt
 import pandas as pd
 
+from tdlm_lightning.analysis import collapse
 from tdlm_lightning.analysis import sweep_plots as sp
+from tdlm_lightning.analysis.protocols import plot_protocols, protocol_table
 from tdlm_lightning.analysis.run_summary import LAYER_COLUMNS
 from tdlm_lightning.analysis.sweep import FINISHED, gather, load_overlaps, load_sweep
 from tdlm_lightning.io.run_dir import LAYERS, METRICS, RELAXATION
@@ -102,6 +104,13 @@ def _sweep_figures(report: Report, sweep_dir: Path, finished: pd.DataFrame, ids:
     else:
         report.skip("training curves per ln alpha / L / T", grid_reason or "none of ln alpha, L, T is swept")
 
+    if finished.schedule.nunique() > 1:
+        table = protocol_table(metrics, finished)
+        report.save("training_vs_schedule", "kT(t), E(t)/E(0) and A(t) per temperature protocol",
+                    "temperature protocols", plot_protocols(table), table, used(table))
+    else:
+        report.skip("training curves per temperature protocol", "one dynamics.schedule.kind")
+
     if layers.empty:
         report.skip("q_l* profiles and phase diagram", "no run spawned replicas (no layers.csv)")
     elif grid_reason:
@@ -114,6 +123,7 @@ def _sweep_figures(report: Report, sweep_dir: Path, finished: pd.DataFrame, ids:
         report.save(f"q_profiles_vs_{label}", f"q_l* (raw and self-normalised) vs l per {KEY_NAMES[label]}",
                     "Figs. 3d, S5, S6c", sp.plot_q_profiles(profile, column), profile, used(profile))
         _phase_diagram(report, finished, layers, key, used)
+    _alpha_collapse(report, finished, layers, used)
 
     if key not in (None, "t_w") or grid_reason:
         reason = grid_reason or f"the sweep varies {KEY_NAMES[key]}, not t_w"
@@ -153,6 +163,22 @@ def _phase_diagram(report: Report, finished: pd.DataFrame, layers: pd.DataFrame,
           f"(slope {fit.slope.iloc[0]:.3g} +- {fit.slope_stderr.iloc[0]:.3g})", flush=True)
 
 
+def _alpha_collapse(report: Report, finished: pd.DataFrame, layers: pd.DataFrame,
+                    used: Callable[[pd.DataFrame], list[str]]) -> None:
+    title = "alpha collapse: q_l* at one alpha and several (M, N) per data kind"
+    if not collapse.is_collapse_sweep(finished):
+        report.skip(title, "needs one alpha and one depth at >= 2 sizes (M, N)")
+    elif layers.empty:
+        report.skip(title, "no run spawned replicas (no layers.csv)")
+    else:
+        profiles = collapse.collapse_profiles(layers)
+        statistics = collapse.collapse_statistics(profiles)
+        report.save("alpha_collapse", title, "SI S3", collapse.plot_collapse(profiles, statistics), profiles,
+                    used(profiles))
+        statistics.to_csv(report.out / "alpha_collapse_statistics.csv", index=False)
+        print("[tdlm-analyze] wrote alpha_collapse_statistics.csv", flush=True)
+
+
 def _overlap_figures(report: Report, sweep_dir: Path, finished: pd.DataFrame) -> None:
     found = False
     for row in finished.itertuples(index=False):
@@ -169,7 +195,7 @@ def _overlap_figures(report: Report, sweep_dir: Path, finished: pd.DataFrame) ->
 
 
 def _index(sweep_dir: Path, runs: pd.DataFrame, report: Report) -> str:
-    cols = ["id", "status", "ln_alpha", "M", "N", "L", "T", "t_w", "test_accuracy_sign_final", "xi_s", "run"]
+    cols = ["id", "status", "data", "ln_alpha", "M", "N", "L", "T", "t_w", "test_accuracy_sign_final", "xi_s", "run"]
     lines = [f"# Analysis of `{sweep_dir}`", "", f"{len(runs)} runs; table: [runs.csv](runs.csv).", "",
              "| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
     for row in runs[cols].itertuples(index=False):

@@ -86,11 +86,13 @@ def _read_run(path: Path, root: Path) -> dict[str, Any]:
         "N": n,
         "L": _get(config, "machine.depth"),
         "T": _get(config, "dynamics.temperature"),
+        "schedule": _get(config, "dynamics.schedule.kind") or "quench",  # the temperature protocol
         "t_w": _get(config, "replicas.t_w") if spawned else None,
         "t_max": _get(config, "t_max"),
         "n_samples": _get(config, "replicas.n_samples"),
         "n_replicas": _get(config, "replicas.n_replicas"),
         "seed": _get(config, "seed"),
+        "data": _get(config, "data.kind") or "mnist",  # runs from before the data scenarios are MNIST runs
     }
     row.update({key: (summary or {}).get(key, math.nan) for key in SUMMARY_KEYS})
     return row
@@ -98,8 +100,9 @@ def _read_run(path: Path, root: Path) -> dict[str, Any]:
 
 def load_sweep(sweep_dir: str | os.PathLike) -> pd.DataFrame:
     """One row per run below sweep_dir: run (path relative to sweep_dir), status, overrides, the key
-    config values (ln_alpha = ln(M/N) as run, alpha, M, N, L, T, t_w of the replica spawn or None,
-    t_max, n_samples, n_replicas, seed) and the summary values of `SUMMARY_KEYS` (NaN if absent).
+    config values (ln_alpha = ln(M/N) as run, alpha, M, N, L, T, schedule (the temperature
+    protocol's kind), t_w of the replica spawn or None, t_max, n_samples, n_replicas, seed, the data
+    kind) and the summary values of `SUMMARY_KEYS` (NaN if absent).
 
     Raises ValueError when no run is found.
     """
@@ -112,12 +115,12 @@ def load_sweep(sweep_dir: str | os.PathLike) -> pd.DataFrame:
 
 def gather(sweep_dir: str | os.PathLike, runs: pd.DataFrame, filename: str) -> pd.DataFrame:
     """The CSV `filename` (metrics.csv, layers.csv, relaxation.csv) of every finished run, stacked,
-    with the run's key columns (run, ln_alpha, M, N, L, T, t_w as spawn_t_w) in front.
+    with the run's key columns (run, data, ln_alpha, M, N, L, T, t_w as spawn_t_w) in front.
 
     Runs without the file (e.g. no replicas, hence no layers.csv) are left out; an empty frame
     is returned when none has it.
     """
-    keys = ["run", "ln_alpha", "M", "N", "L", "T", "t_w"]
+    keys = ["run", "data", "ln_alpha", "M", "N", "L", "T", "t_w"]
     frames = []
     for row in runs[runs.status == FINISHED].itertuples(index=False):
         path = Path(sweep_dir) / row.run / filename

@@ -65,6 +65,13 @@ def plot_layer_curves(frame: pd.DataFrame, quantity: str, t_w: float) -> plt.Fig
                          title=f"{quantity}, t_w = {t_w:g}")
 
 
+def plot_teacher_overlap(frame: pd.DataFrame, quantity: str) -> plt.Figure:
+    """The teacher-student overlap R_l(t) ("R", weights) or R^S_l(t) ("R_S", spins) of every layer from t = 0."""
+    what = "weights J_l" if quantity == "R" else "hidden spins S_l"
+    return _layer_figure(_rows(frame, quantity), xlabel="t (MD time)", ylabel=f"{quantity}_l(t)",
+                         title=f"teacher-student overlap of the {what}")
+
+
 def plot_mean_square(frame: pd.DataFrame) -> plt.Figure:
     """<S_l^2>(t) of every hidden layer from t = 0: below 1/e a layer has collapsed, and its q_l* < 1/e
     whatever its dynamics."""

@@ -5,6 +5,7 @@
     layers.csv                   q_l* (raw, self-normalised), <S_l^2>, phase, test-time overlap per hidden layer
     relaxation.csv               tau_l^c, tau_l^C per waiting time
     overlaps.npz                 replica overlap matrices (`lightning.callbacks.correlations`)
+    teacher.npz                  a teacher scenario's teacher (`lightning.callbacks.teacher_overlap`)
     figures/                     end-of-run PNG figures
     tensorboard/                 TensorBoard event files
     checkpoints/last.ckpt        the latest full checkpoint (resume with ckpt_path=last)
@@ -22,6 +23,7 @@ METRICS = "metrics.csv"
 LAYERS = "layers.csv"
 RELAXATION = "relaxation.csv"
 OVERLAPS = "overlaps.npz"
+TEACHER = "teacher.npz"
 FIGURES = "figures"
 TENSORBOARD = "tensorboard"
 CHECKPOINTS = "checkpoints"
@@ -59,6 +61,10 @@ class RunDir:
     @property
     def overlaps(self) -> Path:
         return self.root / OVERLAPS
+
+    @property
+    def teacher(self) -> Path:
+        return self.root / TEACHER
 
     @property
     def figures(self) -> Path:

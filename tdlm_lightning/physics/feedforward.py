@@ -4,8 +4,10 @@ Two networks share the weights J_l and differ in the activation:
 - "sign": S_l = sgn(J_l S_{l-1} / sqrt(N_{l-1})), the paper's test network (sgn(0) := +1);
 - "tanh": S_l = tanh(J_l S_{l-1}), the map the Hamiltonian itself asks each layer to satisfy.
 On small runs the two can disagree a lot, so both are reported.
-The prediction is the argmax of the output layer's local field: digit index 0 for the label
-(+1, -1) and index 1 for (-1, +1).
+Two readouts compare the output layer's local field with the +/-1 labels: "argmax" (one-hot
+class labels such as the MNIST digits: the predicted class is the argmax of the field, index 0
+for (+1, -1)) and "sign" (labels that are any +/-1 pattern, such as a teacher's outputs: every
+output neuron's sign is a prediction, sgn(0) := +1).
 """
 
 from __future__ import annotations
@@ -19,6 +21,7 @@ from torchmetrics.functional.classification import multiclass_accuracy
 from tdlm_lightning.physics.state import TdlmState
 
 ACTIVATIONS = ("sign", "tanh")
+READOUTS = ("argmax", "sign")
 
 
 def _activate(field: Tensor, activation: str, fan_in: int) -> Tensor:
@@ -41,9 +44,17 @@ def forward(state: TdlmState, images: Tensor, activation: str) -> tuple[list[Ten
     return hidden, torch.bmm(x, state.J_out.transpose(1, 2))
 
 
-def accuracy(state: TdlmState, images: Tensor, labels: Tensor, activation: str) -> Tensor:
-    """Per-replica accuracy [R] of the feed-forward network on (images, +/-1 one-hot labels)."""
+def accuracy(state: TdlmState, images: Tensor, labels: Tensor, activation: str, readout: str = "argmax") -> Tensor:
+    """Per-replica accuracy [R] of the feed-forward network on (images, +/-1 labels).
+
+    "argmax": the share of images whose class (argmax of the field) is the label's; "sign": the
+    share of (image, output neuron) pairs whose field has the label's sign.
+    """
     _, field = forward(state, images, activation)
+    if readout == "sign":
+        return (torch.where(field >= 0, 1.0, -1.0).to(labels.dtype) == labels).flatten(1).to(field.dtype).mean(dim=1)
+    if readout != "argmax":
+        raise ValueError(f"readout must be one of {READOUTS}, got {readout!r}")
     predictions = field.argmax(dim=-1)
     targets = labels.argmax(dim=-1).expand_as(predictions)
     return multiclass_accuracy(

@@ -63,6 +63,17 @@ def auto_correlation(x: Tensor, x_ref: Tensor) -> Tensor:
     return products.sum(dim=1, dtype=torch.float64).div_(products.shape[1]).to(x.dtype)
 
 
+def teacher_student_overlap(student: Tensor, teacher: Tensor) -> Tensor:
+    """Per-replica teacher-student overlap R_l = (1/D) sum_k x_k x_teacher_k, [R].
+
+    With the weights J_l [R, N_l, N_{l-1}] of a student and its teacher's J_l (one system, any
+    shape that broadcasts to the student's) this is R_l = (1/(N_l N_{l-1})) sum J^student J^teacher;
+    with the hidden spins S_l and the teacher's internal representations of the same inputs it is
+    R_l's S counterpart. A student equal to its teacher has R_l = <J_l^2> of the teacher.
+    """
+    return auto_correlation(student, teacher.expand_as(student))
+
+
 def mean_square(x: Tensor) -> Tensor:
     """Per-replica mean square (1/D) sum_k x_k^2, [R]: <S_l^2>, the diagonal q_l^{aa} of the overlaps.
 

@@ -1,12 +1,22 @@
-"""The base of every observer: measure at the MD steps of its own clock, once each."""
+"""The base of every observer: measure at the MD steps of its own clock, once each; and the grids
+of the two-time observables, which observers measuring at the same steps share."""
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from typing import Any
 
 import lightning as L
 
-from tdlm_lightning.md.clock import EventClock
+from tdlm_lightning.md.clock import EventClock, log_spaced_steps
+
+
+def waiting_time_grids(total: int, points_per_decade: float,
+                       waiting: Mapping[float, int]) -> dict[float, EventClock]:
+    """The clock of the two-time observables: for each waiting time (MD step s), s plus the
+    log-spaced steps up to t_max (`total`). Observers on the same grids measure at the same steps."""
+    return {t_w: EventClock(s + k for k in log_spaced_steps(total - s, points_per_decade))
+            for t_w, s in waiting.items()}
 
 
 class ClockedObserver(L.Callback):

@@ -7,7 +7,8 @@ import matplotlib.pyplot as plt
 
 from tdlm_lightning.analysis.run_summary import layer_profile
 from tdlm_lightning.lightning.callbacks.recorder import RunRecorder
-from tdlm_lightning.io.plots import plot_aging, plot_layer_curves, plot_mean_square, plot_q_profile, plot_training
+from tdlm_lightning.io.plots import (plot_aging, plot_layer_curves, plot_mean_square, plot_q_profile,
+                                     plot_teacher_overlap, plot_training)
 
 
 class RunFigures(L.Callback):
@@ -28,6 +29,9 @@ class RunFigures(L.Callback):
                 for t_w in sorted(frame[frame.quantity == quantity].t_w.unique()):
                     figures[f"{quantity}_layers_tw{t_w:g}"] = plot_layer_curves(frame, quantity, t_w)
                 figures[f"{quantity}_aging"] = plot_aging(frame, quantity)
+        for quantity in ("R", "R_S"):  # a teacher scenario's teacher-student overlaps
+            if quantity in measured:
+                figures[f"{quantity}_layers"] = plot_teacher_overlap(frame, quantity)
         if self.spawn_t_w is not None and "q" in measured:
             for quantity in ("q", "q_normalised", "Q"):
                 figures[f"{quantity}_layers_tw{self.spawn_t_w:g}"] = plot_layer_curves(frame, quantity,
