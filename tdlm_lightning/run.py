@@ -13,11 +13,13 @@ from typing import Any
 import lightning as L
 import torch
 from lightning.pytorch.loggers import TensorBoardLogger
+from lightning.pytorch.utilities import rank_zero_only
 from omegaconf import DictConfig, OmegaConf
 
 from tdlm_lightning.analysis.run_summary import summarize_run
 from tdlm_lightning.config import ConfigError, RunSteps, resolve_storage_ratio, validate
 from tdlm_lightning.data import TdlmDataModule
+from tdlm_lightning.data_scenarios import datamodule_for, resolve_boundary_widths
 from tdlm_lightning.io.atomic import atomic_write_text
 from tdlm_lightning.io.run_dir import TENSORBOARD, RunDir
 from tdlm_lightning.lightning.callbacks.checkpointing import MdCheckpoint, RunInterrupted
@@ -27,9 +29,12 @@ from tdlm_lightning.lightning.callbacks.guard import DivergenceGuard
 from tdlm_lightning.lightning.callbacks.progress import MdProgressBar
 from tdlm_lightning.lightning.callbacks.recorder import RunRecorder
 from tdlm_lightning.lightning.callbacks.replicas import ReplicaSpawner
+from tdlm_lightning.lightning.callbacks.teacher_overlap import TeacherOverlapMonitor
 from tdlm_lightning.lightning.callbacks.training_monitor import TrainingMonitor
 from tdlm_lightning.lightning.cuda_graph import GraphedSteps
-from tdlm_lightning.lightning.machine import ThermalMachine
+from tdlm_lightning.lightning.hparams import log_run_hparams
+from tdlm_lightning.lightning.machine import DTYPES, ThermalMachine
+from tdlm_lightning.lightning.strategy import ReplicaShards
 
 log = logging.getLogger(__name__)
 
@@ -86,8 +91,10 @@ def check_accelerator(cfg: DictConfig) -> None:
 
 
 def prepare_config(cfg: DictConfig) -> PreparedConfig:
-    """Resolve alpha / ln_alpha, then validate every key; raises ConfigError naming the key."""
+    """Resolve alpha / ln_alpha and the boundary widths, then validate every key; raises ConfigError
+    naming the key."""
     ratio = resolve_storage_ratio(cfg)
+    resolve_boundary_widths(cfg)
     steps = validate(cfg)
     check_memory(cfg)
     return PreparedConfig(ratio, steps)
@@ -106,6 +113,8 @@ def observers(cfg: DictConfig, steps: RunSteps, recorder: RunRecorder, checkpoin
     if steps.waiting:
         callbacks.append(CorrelationMonitor(recorder, obs.points_per_decade, steps.waiting, spawn_t_w=steps.spawn_t_w,
                                             overlap_steps=steps.overlaps, test_overlaps=obs.test_overlaps))
+    if cfg.data.kind == "teacher":
+        callbacks.append(TeacherOverlapMonitor(recorder, obs.points_per_decade, steps.waiting))
     callbacks.append(RunFigures(recorder, spawn_t_w=steps.spawn_t_w))
     return callbacks
 
@@ -135,13 +144,13 @@ def build_run(cfg: DictConfig, run_dir: str | Path) -> Run:
     run_dir.mkdir(parents=True, exist_ok=True)
     L.seed_everything(cfg.seed, workers=True, verbose=False)
     d, m, dyn, rep = cfg.data, cfg.machine, cfg.dynamics, cfg.replicas
-    datamodule = TdlmDataModule(source=d.source, n_train=d.n_train, n_test=d.n_test, digits=tuple(d.digits),
-                                seed=cfg.seed, root=d.root, download=d.download)
+    protocol = prepared.steps.protocol  # a constant kT keeps the machine's hyperparameters as they were
+    datamodule = datamodule_for(cfg, DTYPES[m.dtype])
     machine = ThermalMachine(
         width=m.width, depth=m.depth, n_train=d.n_train, n_input=m.n_input, n_output=m.n_output,
         n_samples=rep.n_samples, dt=dyn.dt, temperature=dyn.temperature, friction=dyn.friction, mass=dyn.mass,
         scheme=dyn.scheme, init_velocity=dyn.init_velocity, forces=m.forces, t_max=cfg.t_max, dtype=m.dtype,
-        seed=cfg.seed, backend=m.backend,
+        seed=cfg.seed, backend=m.backend, schedule=None if protocol.constant else protocol.as_dict(),
     )
     if cfg.trainer.cuda_graph_steps:
         machine.graphed_steps = GraphedSteps(cfg.trainer.cuda_graph_steps)
@@ -155,17 +164,19 @@ def build_run(cfg: DictConfig, run_dir: str | Path) -> Run:
         callbacks.append(DivergenceGuard(cfg.guard.kinetic_temperature_max, cfg.guard.kinetic_temperature_min,
                                          cfg.guard.window))
     callbacks.append(checkpoint)  # last: files on disk are never behind the checkpoint
-    loggers = [TensorBoardLogger(save_dir=str(run_dir), name=TENSORBOARD, version="")] if cfg.logger.tensorboard \
-        else []
+    loggers = [TensorBoardLogger(save_dir=str(run_dir), name=TENSORBOARD, version="", default_hp_metric=False)] \
+        if cfg.logger.tensorboard else []
     trainer = L.Trainer(
         accelerator=cfg.trainer.accelerator, devices=cfg.trainer.devices, logger=loggers or False,
+        strategy=ReplicaShards() if cfg.trainer.devices > 1 else "auto", use_distributed_sampler=False,
         callbacks=callbacks, max_epochs=1, max_steps=-1, limit_val_batches=0, num_sanity_val_steps=0,
         enable_checkpointing=False, enable_progress_bar=cfg.trainer.enable_progress_bar,
         enable_model_summary=False, deterministic=True, default_root_dir=str(run_dir),
     )
     info = {"config": OmegaConf.to_container(cfg, resolve=True), "storage_ratio": prepared.storage_ratio,
             "alpha": d.n_train / m.width, "n_steps": machine.total_steps}
-    atomic_write_text(RunDir(run_dir).run_info, json.dumps(info, indent=2))
+    if rank_zero_only.rank == 0:  # of the processes sharing a run (trainer.devices), rank 0 alone writes
+        atomic_write_text(RunDir(run_dir).run_info, json.dumps(info, indent=2))
     return Run(cfg, run_dir, datamodule, machine, recorder, checkpoint, trainer, ckpt_path, prepared.steps)
 
 
@@ -187,8 +198,11 @@ def execute(run: Run) -> dict[str, Any]:
         # Steps integrated by this process: a resumed run started at the checkpoint's step.
         "steps_per_second": (run.machine.md_step - run.machine.resumed_at_step) / seconds if seconds > 0
         else float("nan"),
-        **summarize_run(run.recorder.table.frame(), run.cfg.machine.depth, run.steps.spawn_t_w, run.run_dir),
+        **summarize_run(run.recorder.table.frame(), run.cfg.machine.depth, run.steps.spawn_t_w,
+                        run.run_dir if run.trainer.is_global_zero else None),
     }
+    if not run.trainer.is_global_zero:
+        return summary
     info_path = RunDir(run.run_dir).run_info
     info = json.loads(info_path.read_text())
     info["summary"] = summary
@@ -197,5 +211,6 @@ def execute(run: Run) -> dict[str, Any]:
     info.update(backend=choice.name, backend_reason=choice.reason)
     info["noise_stream"] = run.trainer.optimizers[0].noise_stream  # and its noise on this (a resume keeps the saved one)
     atomic_write_text(info_path, json.dumps(info, indent=2))
+    log_run_hparams(run.trainer.loggers, info["config"], summary, run.machine.md_step)
     log.info("finished: %s", json.dumps(summary))
     return summary

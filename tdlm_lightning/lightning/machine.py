@@ -28,7 +28,9 @@ from tdlm_lightning.lightning.cuda_graph import GraphedSteps, StepProgram
 from tdlm_lightning.md import LangevinOptimizer
 from tdlm_lightning.md.clock import md_steps
 from tdlm_lightning.md.packing import pack, packed_empty_like, span
+from tdlm_lightning.md.schedule import Protocol, TemperatureSchedule
 from tdlm_lightning.physics.feedforward import accuracy
+from tdlm_lightning.physics.fused_forces import TritonForces
 from tdlm_lightning.physics.hamiltonian import AutogradForces, Forces, TorchForces
 from tdlm_lightning.physics.state import REPLICA_DIM, TdlmState, uniform_state
 
@@ -43,7 +45,8 @@ class ThermalMachine(L.LightningModule):
     """A TDLM of depth L and width N on M training images, integrated by Langevin MD.
 
     ``forces`` picks the closed form ("analytic") or the autograd reference; ``backend`` which
-    implementation runs the closed form and the update (`kernels.backend`: auto, torch, native).
+    implementation runs the closed form and the update (`kernels.backend`: auto, torch, native, triton).
+    ``schedule`` is the heat bath's `md.schedule.Protocol` as a dict (None: kT = ``temperature``).
     """
 
     def __init__(
@@ -65,6 +68,7 @@ class ThermalMachine(L.LightningModule):
         t_max: float = 1.0,
         dtype: str = "float32",
         seed: int = 0,
+        schedule: dict[str, Any] | None = None,
     ) -> None:
         super().__init__()
         if forces not in FORCE_PATHS:
@@ -72,7 +76,7 @@ class ThermalMachine(L.LightningModule):
         if dtype not in DTYPES:
             raise ValueError(f"dtype must be one of {sorted(DTYPES)}, got {dtype!r}")
         for key, value, low in (("width", width, 1), ("depth", depth, 2), ("n_train", n_train, 1),
-                                ("n_input", n_input, 1), ("n_output", n_output, 2), ("n_samples", n_samples, 1)):
+                                ("n_input", n_input, 1), ("n_output", n_output, 1), ("n_samples", n_samples, 1)):
             if int(value) != value or value < low:
                 raise ValueError(f"{key} must be an integer >= {low}, got {value}")
         self.save_hyperparameters()
@@ -88,6 +92,8 @@ class ThermalMachine(L.LightningModule):
         self._forces: Forces | None = None
         self._cache: tuple[int, Tensor, TdlmState] | None = None
         self._standalone: LangevinOptimizer | None = None  # the integrator outside a Trainer
+        self.protocol = Protocol("quench", temperature, temperature) if schedule is None else Protocol(**schedule)
+        self.temperature_schedule: TemperatureSchedule | None = None  # stepped once per MD step
 
         state = uniform_state(depth, width, n_train, n_input, n_output, n_samples,
                               torch.Generator().manual_seed(seed), DTYPES[dtype])
@@ -138,7 +144,9 @@ class ThermalMachine(L.LightningModule):
         return self.state.weight_layers()[layer - 1]
 
     def set_boundaries(self, data: Any) -> None:
-        """Take the fixed boundaries S_0, S_L (and the test set) from a `BinaryMnist`, and resolve the backend."""
+        """Take the fixed boundaries S_0, S_L (and the test set) from a `BinaryMnist` or a scenario's
+        `Boundaries`, and resolve the backend. Labels are read by argmax unless the data names its
+        `readout` (`physics.feedforward.accuracy`)."""
         if data.train_images.shape != (self.hparams.n_train, self.hparams.n_input):
             raise ValueError(
                 f"training images have shape {tuple(data.train_images.shape)} but the machine expects "
@@ -149,6 +157,7 @@ class ThermalMachine(L.LightningModule):
         self.labels = data.train_labels.to(device, real)
         self.test_images = data.test_images.to(device, real)
         self.test_labels = data.test_labels.to(device, real)
+        self.readout = getattr(data, "readout", "argmax")
         self.backend_choice = resolve(self.hparams.backend, device)
         self._forces = None
         self._cache = None
@@ -168,6 +177,8 @@ class ThermalMachine(L.LightningModule):
             grads = TdlmState(*packed_empty_like(list(state)))  # back to back, as the state
             if self.hparams.forces == "autograd":
                 kind = AutogradForces
+            elif self.backend_choice.name == "triton" and TritonForces.fits(state):
+                kind = TritonForces
             else:
                 kind = NativeForces if self.backend_choice.native else TorchForces
             self._forces = kind(state, self.images, self.labels, grads)
@@ -200,7 +211,7 @@ class ThermalMachine(L.LightningModule):
     def accuracies(self, split: str = "test") -> dict[str, Tensor]:
         """Per-replica accuracy [R] of the sign and tanh feed-forward networks on a split."""
         images, labels = (self.test_images, self.test_labels) if split == "test" else (self.images, self.labels)
-        return {act: accuracy(self.state, images, labels, act) for act in ("sign", "tanh")}
+        return {act: accuracy(self.state, images, labels, act, self.readout) for act in ("sign", "tanh")}
 
     def force_paths(self) -> dict[str, str]:
         """What a trajectory's round-off depends on, as run.json and the checkpoint record it."""
@@ -211,17 +222,27 @@ class ThermalMachine(L.LightningModule):
     # ------------------------------------------------------------------------- integration
     def make_optimizer(self, **options: Any) -> LangevinOptimizer:
         """The Langevin integrator of this machine's dynamics; ``options`` go to LangevinOptimizer
-        (e.g. ``capturable=True``). The update is the compiled one where the backend is native."""
+        (e.g. ``capturable=True``). The update is the compiled one where the backend is native or triton."""
         hp = self.hparams
         if "fused" not in options and self.backend_choice is not None:
-            options["fused"] = self.backend_choice.native and not options.get("capturable", False)
+            options["fused"] = self.backend_choice.fused and not options.get("capturable", False)
         return LangevinOptimizer(
-            self.parameters(), dt=hp.dt, temperature=hp.temperature, friction=hp.friction, mass=hp.mass,
+            self.parameters(), dt=hp.dt, temperature=self.protocol.temperature(0), friction=hp.friction, mass=hp.mass,
             bounds=WALLS, scheme=hp.scheme, init_velocity=hp.init_velocity, **options,
         )
 
-    def configure_optimizers(self) -> LangevinOptimizer:
-        return self.make_optimizer()
+    def make_schedule(self, optimizer: LangevinOptimizer) -> TemperatureSchedule | None:
+        """The heat bath's schedule on ``optimizer`` from this MD step on; None where kT is constant."""
+        return None if self.protocol.constant else TemperatureSchedule(optimizer, self.protocol, self.md_step - 1)
+
+    def configure_optimizers(self) -> LangevinOptimizer | dict[str, Any]:
+        """The integrator, and its temperature schedule in Lightning's scheduler slot (checkpointed
+        with the run; this machine steps it after every MD step)."""
+        optimizer = self.make_optimizer()
+        self.temperature_schedule = self.make_schedule(optimizer)
+        if self.temperature_schedule is None:
+            return optimizer
+        return {"optimizer": optimizer, "lr_scheduler": self.temperature_schedule}
 
     @property
     def integrator(self) -> LangevinOptimizer:
@@ -233,8 +254,13 @@ class ThermalMachine(L.LightningModule):
         return self._standalone
 
     def kinetic_temperature(self) -> Tensor:
-        """The instantaneous kinetic kT of all degrees of freedom (a 0-dim tensor)."""
-        return self.integrator.kinetic_temperature()
+        """The instantaneous kinetic kT of all degrees of freedom, of every rank's replicas (a 0-dim tensor)."""
+        kinetic = self.integrator.kinetic_temperature()  # ranks hold equal blocks: their mean is the whole run's
+        return kinetic if self._trainer is None else self.trainer.strategy.reduce(kinetic, reduce_op="mean")
+
+    def bath_temperature(self) -> float:
+        """The heat bath's kT of the next MD step (the schedule's value)."""
+        return self.integrator.param_groups[0]["temperature"]
 
     def _set_grads(self, grads: TdlmState) -> None:
         """dH/dx as the parameters' .grad (the force buffers persist: usually already in place)."""
@@ -254,6 +280,8 @@ class ThermalMachine(L.LightningModule):
         self._set_grads(self.forces()[1])
         optimizer.step()
         self.md_step += 1
+        if self.temperature_schedule is not None:
+            self.temperature_schedule.step()
 
     @torch.no_grad()
     def integrate(self, n_steps: int, optimizer: torch.optim.Optimizer | None = None) -> None:
@@ -267,11 +295,13 @@ class ThermalMachine(L.LightningModule):
         """
         wrapped = self.optimizers() if optimizer is None else None
         raw = optimizer if optimizer is not None else wrapped.optimizer
-        if optimizer is not None:
+        if optimizer is not None and optimizer is not self._standalone:
             self._standalone = optimizer
+            self.temperature_schedule = self.make_schedule(optimizer)
         left = n_steps
         while left and not self.interrupt_requested:
-            program = self._graph_program(raw) if self.graphed_steps is not None else None
+            graphed = self.graphed_steps is not None and self.temperature_schedule is None  # a graph holds kT fixed
+            program = self._graph_program(raw) if graphed else None
             block = self.graphed_steps.block(program.key) if program is not None else 0
             if 0 < block <= left - (wrapped is not None):
                 self.graphed_steps.advance(program)

@@ -1,6 +1,7 @@
 # A SLURM cluster through submitit: `python train.py -m hydra/launcher=slurm experiment=<preset>`.
-# One sweep point = one array task on one GPU. Adapt partition (and account / qos) to your site;
-# every key can also be set on the command line, e.g. hydra.launcher.partition=gpu-long.
+# One sweep point = one array task on one GPU (or on K, see gpus_per_node). Adapt partition (and
+# account / qos) to your site; every key can also be set on the command line, e.g.
+# hydra.launcher.partition=gpu-long.
 # All keys: hydra_plugins/hydra_submitit_launcher/config.py (SlurmQueueConf).
 # Pass ckpt_path=last on the command line: a requeued task then continues from
 # <job dir>/checkpoints/last.ckpt (saved every checkpoint.every_steps MD steps and on the SIGTERM
@@ -11,8 +12,8 @@ defaults:
 partition: gpu            # your GPU partition (sinfo -s lists them)
 account: null             # --account, where your site requires one
 qos: null
-gpus_per_node: 1          # the TDLM runs on one device (trainer.devices=1)
-tasks_per_node: 1
+gpus_per_node: 1          # = trainer.devices: K GPUs share a run's replicas (docs/multi_gpu.md)
+tasks_per_node: 1         # = trainer.devices: one process per GPU, started by srun
 cpus_per_task: 4          # data loading is trivial; a few cores for Python and the figures
 mem_gb: 16
 timeout_min: 1440         # a paper-scale run is 5.5e7 MD steps: check steps_per_second in a

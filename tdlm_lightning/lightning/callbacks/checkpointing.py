@@ -5,7 +5,10 @@ layout), the optimizer's state (velocities and its generator), every callback's 
 table, the measurement clocks, the t_w snapshots, the overlap matrices) and the loops. The
 integration uses no other random numbers, so resuming from it continues the same trajectory
 bit for bit. It is written to a temporary file, fsynced and renamed over `last.ckpt`, so a kill
-at any instant leaves the previous checkpoint readable.
+at any instant leaves the previous checkpoint readable. A run shared by several processes
+(`trainer.devices`) has one checkpoint of the whole run, gathered from every rank and written
+by rank 0 (`lightning.strategy`), which resumes with the same trainer.devices only; a signal to
+any of its processes stops them all at the end of the integration chunk.
 """
 
 from __future__ import annotations
@@ -20,6 +23,7 @@ import torch
 
 from tdlm_lightning.io.atomic import atomic_write
 from tdlm_lightning.io.run_dir import LAST_CHECKPOINT, RunDir
+from tdlm_lightning.lightning.sharding import DEVICES_KEY, check_devices, world
 
 log = logging.getLogger(__name__)
 SIGNALS = (signal.SIGTERM, signal.SIGUSR1)
@@ -46,7 +50,7 @@ class MdCheckpoint(L.Callback):
 
     def _handle(self, signum: int, frame: Any) -> None:
         self.signal_received = signum
-        if self._machine is not None:
+        if self._machine is not None and world(self._machine)[1] == 1:  # shared runs stop together, at a chunk end
             self._machine.interrupt_requested = True
 
     def on_train_start(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
@@ -57,7 +61,10 @@ class MdCheckpoint(L.Callback):
 
     def on_train_batch_end(self, trainer: L.Trainer, pl_module: L.LightningModule, *args: Any) -> None:
         step = pl_module.md_step
-        if self.signal_received is not None:
+        received = trainer.strategy.reduce(torch.tensor(self.signal_received or 0, device=pl_module.device),
+                                           reduce_op="max")
+        if received:  # on any rank
+            self.signal_received = int(received)
             self.save(trainer)
             log.warning("signal %d received: checkpoint saved at MD step %d; resume with ckpt_path=last",
                         self.signal_received, step)
@@ -76,9 +83,16 @@ class MdCheckpoint(L.Callback):
             signal.signal(sig, handler)
         self._previous_handlers.clear()
 
+    def on_save_checkpoint(self, trainer: L.Trainer, pl_module: L.LightningModule, checkpoint: dict[str, Any]) -> None:
+        checkpoint[DEVICES_KEY] = trainer.world_size
+
+    def on_load_checkpoint(self, trainer: L.Trainer, pl_module: L.LightningModule, checkpoint: dict[str, Any]) -> None:
+        check_devices(checkpoint, trainer.world_size)
+
     def save(self, trainer: L.Trainer, name: str = LAST_CHECKPOINT) -> None:
-        """Write the full checkpoint atomically to checkpoints/<name>."""
+        """Write the full checkpoint atomically to checkpoints/<name>; every rank takes part in
+        making it (the whole run's state is gathered), rank 0 alone writes it."""
+        checkpoint = trainer._checkpoint_connector.dump_checkpoint(weights_only=False)
         if not trainer.is_global_zero:
             return
-        checkpoint = trainer._checkpoint_connector.dump_checkpoint(weights_only=False)
         atomic_write(self.path.with_name(name), lambda f: torch.save(checkpoint, f))

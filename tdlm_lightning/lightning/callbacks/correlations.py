@@ -6,7 +6,9 @@ c_l(t, t_w), C_l(t, t_w) are measured at t_w + t for t on a log grid up to t* = 
 After the replica spawn the replica correlations q_l, Q_l (pairs a < b within a sample) and the
 overlaps of the sign test network's internal representations on the test images (`q_test`,
 Fig. 3d) are measured on the spawn's grid, and the full (N_s N_r)^2 overlap matrices of every
-layer are kept at the configured times and written to `overlaps.npz`:
+layer are kept at the configured times and written to `overlaps.npz`. With the replicas shared
+over processes (`lightning.sharding`), every rank keeps the whole run's snapshots and matrices
+and rank 0 writes the file:
 
     t [K], step [K]            time since the spawn's t_w and absolute MD step of each matrix
     sample_of_replica [R]      sample index of every replica (replica-major by sample)
@@ -28,9 +30,10 @@ import torch
 from torch import Tensor
 
 from tdlm_lightning.io.atomic import atomic_write
-from tdlm_lightning.lightning.callbacks.clocked import ClockedObserver
+from tdlm_lightning.lightning.callbacks.clocked import ClockedObserver, waiting_time_grids
 from tdlm_lightning.lightning.callbacks.recorder import RunRecorder, elapsed
-from tdlm_lightning.md.clock import EventClock, log_spaced_steps, log_time_index
+from tdlm_lightning.lightning.sharding import state_block, whole_state, world
+from tdlm_lightning.md.clock import EventClock, log_time_index
 from tdlm_lightning.physics.feedforward import forward
 from tdlm_lightning.physics.observables import (
     auto_correlation,
@@ -64,9 +67,7 @@ class CorrelationMonitor(ClockedObserver):
 
     # ----------------------------------------------------------------------------- clocks
     def setup(self, trainer: L.Trainer, pl_module: L.LightningModule, stage: str) -> None:
-        total = pl_module.total_steps
-        self.grids = {t_w: EventClock(s + k for k in log_spaced_steps(total - s, self.points_per_decade))
-                      for t_w, s in self.t_w_steps.items()}
+        self.grids = waiting_time_grids(pl_module.total_steps, self.points_per_decade, self.t_w_steps)
         self.clock = EventClock(set().union(*(g.steps for g in self.grids.values()), self.overlap_steps))
 
     @property
@@ -80,7 +81,7 @@ class CorrelationMonitor(ClockedObserver):
         state = tuple(t.detach() for t in machine.state)
         for t_w, t_w_step in self.t_w_steps.items():
             if step == t_w_step:
-                self.snapshots[t_w] = tuple(t.clone() for t in state)
+                self.snapshots[t_w] = tuple(t.clone() for t in whole_state(machine, state))  # of every rank
             if t_w in self.snapshots and step in self.grids[t_w]:
                 self._auto_correlations(machine, t_w, state)
         if self.replica_pairs and self.spawn_t_w in self.snapshots and step in self.grids[self.spawn_t_w]:
@@ -100,22 +101,22 @@ class CorrelationMonitor(ClockedObserver):
                 self.recorder.log_scalar(f"aging_{tags[l]}", stats[0, l], log_time_index(t))
 
     def _auto_correlations(self, machine: L.LightningModule, t_w: float, state: tuple[Tensor, ...]) -> None:
-        reference = self.snapshots[t_w]
-        grow = machine.n_total // reference[1].shape[0]
+        reference = self.snapshots[t_w]  # of the whole run
+        grow = machine.n_total * world(machine)[1] // reference[1].shape[0]
         if grow > 1:  # a snapshot taken before the spawn serves all replicas of its sample
             reference = tuple(r.repeat_interleave(grow, dim=d) for r, d in zip(reference, REPLICA_DIM.values()))
             self.snapshots[t_w] = reference
-        now, then = TdlmState(*state), TdlmState(*reference)
+        now, then = TdlmState(*state), TdlmState(*state_block(machine, reference))
         for quantity, now_layers, then_layers in (("c", now.spin_layers(), then.spin_layers()),
                                                   ("C", now.weight_layers(), then.weight_layers())):
             per_layer = [auto_correlation(x, x0) for x, x0 in zip(now_layers, then_layers)]
             self._layer_values(machine, quantity, t_w, per_layer)
 
     def _replica_correlations(self, machine: L.LightningModule, state: tuple[Tensor, ...], keep: bool) -> None:
-        now = TdlmState(*state)
+        now = TdlmState(*whole_state(machine, state))  # pairs of replicas on different ranks meet here
         groups = {"q": now.spin_layers(), "Q": now.weight_layers()}
         if self.test_overlaps:
-            groups["q_test"] = forward(machine.state, machine.test_images, "sign")[0]
+            groups["q_test"] = forward(now, machine.test_images, "sign")[0]
         t = elapsed(machine, self.t_w_steps[self.spawn_t_w])
         for quantity, layers in groups.items():
             matrices = torch.stack([overlap_matrix(x) for x in layers])
@@ -142,6 +143,8 @@ class CorrelationMonitor(ClockedObserver):
                 self.recorder.log_scalar(f"aging_{tag}", mean, log_time_index(t))
 
     def _write_overlaps(self, machine: L.LightningModule) -> None:
+        if world(machine)[0] != 0:
+            return
         arrays = {k: torch.stack(v).numpy() if isinstance(v[0], Tensor) else np.asarray(v)
                   for k, v in self.matrices.items() if len(v)}
         arrays.update(sample_of_replica=sample_of_replica(machine.n_samples, machine.n_replicas).numpy(),

@@ -5,8 +5,9 @@ Checked at the end of every integration chunk (so at least every checkpoint inte
 - the kinetic temperature must stay inside [kinetic_temperature_min, kinetic_temperature_max]
   for no longer than `window` MD time. The default upper bound is 10x the temperature the
   system would have if its whole initial energy E(0) + K(0) were turned into heat,
-  2 (E(0) + K(0)) / n_dof + T: friction only removes energy and the bath adds ~kT per degree of
-  freedom, so a correct trajectory never gets there; a dt that is too large does.
+  2 (E(0) + K(0)) / n_dof + T, with T the temperature schedule's highest kT: friction only
+  removes energy and the bath adds ~kT per degree of freedom, so a correct trajectory never
+  gets there; a dt that is too large does.
 The guard raises `DivergenceError` naming the step, the layer and the likely cause. It sits
 before the checkpoint callback, so the last good checkpoint is never overwritten by a bad state.
 """
@@ -19,6 +20,7 @@ from typing import Any
 import lightning as L
 import torch
 
+from tdlm_lightning.lightning.sharding import whole_replicas
 from tdlm_lightning.physics.state import REPLICA_DIM
 
 HEADROOM = 10.0
@@ -52,13 +54,13 @@ class DivergenceGuard(L.Callback):
         if self.kinetic_temperature_max is not None:
             return self.kinetic_temperature_max
         n_dof = sum(p.numel() for p in machine.parameters()) / machine.n_total
-        initial = float(machine.initial_energy.sum(dim=1).mean())
-        temperature = machine.hparams.temperature
+        initial = float(whole_replicas(machine, machine.initial_energy).sum(dim=1).mean())
+        temperature = machine.protocol.highest  # the hottest bath of the temperature schedule
         return HEADROOM * (2 * initial / n_dof + 2 * temperature)
 
     def on_train_batch_end(self, trainer: L.Trainer, machine: L.LightningModule, *args: Any) -> None:
         step, names = machine.md_step, _layer_names(machine.hparams.depth)
-        energies = machine.energies()
+        energies = whole_replicas(machine, machine.energies())  # every rank decides alike, so all stop together
         bad = (~torch.isfinite(energies)).any(dim=0)
         if bad.any():
             layers = ", ".join(f"E_{int(l) + 1}" for l in bad.nonzero().flatten())
@@ -66,7 +68,7 @@ class DivergenceGuard(L.Callback):
                                   "forces from a dt too large or a corrupted state)")
         for name, layers in names.items():
             tensor = getattr(machine, name).detach()
-            per_layer = _per_layer(tensor.isfinite(), name).all(dim=-1)
+            per_layer = whole_replicas(machine, _per_layer(tensor.isfinite(), name).all(dim=-1)[None]).all(dim=0)
             if not per_layer.all():
                 which = layers[int((~per_layer).nonzero()[0])] if len(layers) > 1 else layers[0]
                 raise DivergenceError(f"MD step {step}: {which} has non-finite entries (likely cause: dt too large)")
@@ -96,6 +98,7 @@ class DivergenceGuard(L.Callback):
         for name, layers in names.items():
             velocity = optimizer.state[getattr(machine, name)]["velocity"]
             per_layer = _per_layer(velocity.square(), name).mean(dim=-1) * mass
+            per_layer = whole_replicas(machine, per_layer[None]).mean(dim=0)  # equal blocks: the whole run's mean
             for label, value in zip(layers, per_layer.tolist()):
                 if value > best[1]:
                     best = (label, value)

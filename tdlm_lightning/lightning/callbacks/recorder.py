@@ -12,6 +12,7 @@ from torch import Tensor
 
 from tdlm_lightning.io.records import MetricsTable
 from tdlm_lightning.io.run_dir import RunDir
+from tdlm_lightning.lightning.sharding import whole_replicas
 from tdlm_lightning.physics.observables import mean_and_sem, sample_means
 
 
@@ -52,9 +53,10 @@ class RunRecorder(L.Callback):
                         tag_of_layer: dict[int, str | None], t_w: float = 0.0, t_w_step: int = 0) -> np.ndarray:
         """Per-replica values [R, len(layers)] -> one row per layer; returns [mean, sem] x layers.
 
-        `t_w` labels the rows; the time since it is counted from its MD step `t_w_step`.
+        `t_w` labels the rows; the time since it is counted from its MD step `t_w_step`. With the
+        replicas shared over processes, `values` is this rank's block and the rows are of all of them.
         """
-        per_sample = sample_means(values, machine.n_samples, machine.n_replicas)
+        per_sample = sample_means(whole_replicas(machine, values), machine.n_samples, machine.n_replicas)
         mean, sem = mean_and_sem(per_sample)
         stats = torch.stack([mean, sem]).double().cpu().numpy()
         t = elapsed(machine, t_w_step)
