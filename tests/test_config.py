@@ -12,7 +12,8 @@ import torch
 from omegaconf import OmegaConf
 
 from conftest import compose
-from tdlm_lightning.config import SCHEMA, ConfigError, check_key, check_override_keys, configuration_markdown, main
+from tdlm_lightning.config import SCHEMA, ConfigError, check_key, check_override_keys
+from tdlm_lightning.config_page import configuration_markdown, main
 from tdlm_lightning.run import build_run, prepare_config
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -123,7 +124,7 @@ def test_configuration_page_is_generated_from_the_schema(tmp_path, capsys):
     page = configuration_markdown()
     assert all(f"| `{key}` |" in page for key in SCHEMA)
     committed = (ROOT / "docs" / "configuration.md").read_text()
-    assert committed == page, "docs/configuration.md is stale: python -m tdlm_lightning.config --out docs/configuration.md"
+    assert committed == page, "docs/configuration.md is stale: python -m tdlm_lightning.config_page --out docs/configuration.md"
     assert main(["--out", str(tmp_path / "page.md")]) == 0
     assert (tmp_path / "page.md").read_text() == page
     assert main([]) == 0
