@@ -7,7 +7,7 @@ Times ThermalMachine.integrate (forces + LangevinOptimizer, outside Lightning) a
 Fig. 3 shape (M=2000, N=10, L=10, float32 state) for 16, 160 and 600 replicas, then at N = 40,
 100 and 1000 (`--widths`, 16 replicas, fewer steps), on each backend of `--backends`: `triton`
 (the fused Triton step; `TritonForces` up to N = 64, the cuBLAS forces beyond) and `torch`
-(today's eager path). Prints steps/s, replica-steps/s and the projected wall time of the Fig. 3
+(the eager path). Prints steps/s, replica-steps/s and the projected wall time of the Fig. 3
 run (t* = 5e5 MD time = 5e7 steps of dt = 1e-2): projection = 5e7 / (steady-state steps/s),
 i.e. linear in steps, which holds because a step does the same work at every t and nothing is
 measured on most steps (measurements are log-spaced: ~10 per decade, a few hundred in 5e7

@@ -4,7 +4,7 @@
 
 Counts, on CPU, the bytes one MD step moves on two GPU paths:
 
-* today's eager path (`LangevinOptimizer(capturable=True)`, the torch backend: the foreach update
+* the eager path (`LangevinOptimizer(capturable=True)`, the torch backend: the foreach update
   and the branch-free fold), run under a dispatch mode that counts, for every aten op, the bytes
   of its tensor arguments and results;
 * the fused path (``machine.backend=triton``): `TritonForces` (the first layer's GEMMs and two
@@ -75,7 +75,7 @@ class TrafficCounter(TorchDispatchMode):
 
 
 def eager_step(machine: bench.ThermalMachine) -> tuple[TrafficCounter, TrafficCounter]:
-    """The counted forces and update of one step of today's GPU path."""
+    """The counted forces and update of one step of the eager GPU path (machine.backend=torch)."""
     forces, update = TrafficCounter(), TrafficCounter()
     optimizer = machine.make_optimizer(capturable=True)
     machine.integrate(2, optimizer)
@@ -150,15 +150,15 @@ def main(argv: list[str] | None = None) -> dict[str, float]:
     state_bytes = sum(t.numel() * t.element_size() for t in machine.state)
     print(f"M={args.M} N={args.N} L={args.L} replicas={args.replicas}: state {state_bytes / 1e6:.1f} MB")
     eager, fused = eager_step(machine), fused_step(machine)
-    today = report("one MD step, eager (today's GPU path)", eager, state_bytes, args.bandwidth)
+    eager_hours = report("one MD step, eager (machine.backend=torch)", eager, state_bytes, args.bandwidth)
     hours = report("one MD step, fused (machine.backend=triton)", fused, state_bytes, args.bandwidth)
     ideal = 4 * state_bytes / args.bandwidth
-    print(f"Fig. 3 (5e7 steps) at {args.bandwidth / 1e12:.1f} TB/s: {today:.1f} h today, {hours:.1f} h fused; an ideal "
+    print(f"Fig. 3 (5e7 steps) at {args.bandwidth / 1e12:.1f} TB/s: {eager_hours:.1f} h eager, {hours:.1f} h fused; an ideal "
           f"step moving x and v in and out once: {ideal * 1e6:.0f} us/step, {PAPER_STEPS * ideal / 3600:.1f} h")
     return {"kernels": sum(sum(c.kernels.values()) for c in eager),
             "update_bytes": sum(eager[1].bytes.values()), "fused_update_bytes": sum(fused[1].bytes.values()),
             "fused_kernels": sum(sum(c.kernels.values()) for c in fused), "state_bytes": state_bytes,
-            "hours_today": today, "hours_fused": hours}
+            "hours_eager": eager_hours, "hours_fused": hours}
 
 
 if __name__ == "__main__":

@@ -93,6 +93,6 @@ def test_the_gpu_traffic_model_counts_at_least_what_an_update_must_move(capsys):
     state = model["state_bytes"]
     assert model["kernels"] > 10 and model["update_bytes"] >= 5 * state
     assert 5 * state <= model["fused_update_bytes"] <= 5 * state + 10 * 4
-    assert model["hours_fused"] < model["hours_today"] and model["fused_kernels"] < model["kernels"]
+    assert model["hours_fused"] < model["hours_eager"] and model["fused_kernels"] < model["kernels"]
     out = capsys.readouterr().out
-    assert "bandwidth floor" in out and "h today" in out and "h fused" in out
+    assert "bandwidth floor" in out and "h eager" in out and "h fused" in out

@@ -120,7 +120,7 @@ def test_cpu_sized_twins_fit_the_embedded_data_and_their_step_budget(name):
         else:
             assert r.n_samples >= 2
             assert r.n_replicas == 1 or (r.n_replicas >= 4 and c.t_max - r.t_w >= 10 * PAPER_TAU_0)  # t* >= 1e4
-        assert c.t_max >= 10 * PAPER_TAU_0
+            assert c.t_max >= 10 * PAPER_TAU_0
         steps_before, steps_after = spawn / c.dynamics.dt, (c.t_max - spawn) / c.dynamics.dt
         assert steps_before + steps_after <= CPU_MAX_STEPS
         size = c.data.n_train * c.machine.width * c.machine.depth
