@@ -33,10 +33,10 @@ from torch import Tensor
 from tdlm_lightning.config import ConfigError, check_key
 from tdlm_lightning.data import TdlmDataModule, load_binary_mnist
 from tdlm_lightning.physics.feedforward import forward
-from tdlm_lightning.physics.state import TdlmState
+from tdlm_lightning.physics.state import TdlmState, uniform_state
 
 __all__ = ["DATA_KINDS", "INPUTS", "MNIST_PIXELS", "Boundaries", "ScenarioDataModule", "datamodule_for",
-           "load_scenario", "random_patterns", "resolve_boundary_widths", "stream_seed", "teach", "uniform_teacher"]
+           "load_scenario", "random_patterns", "resolve_boundary_widths", "stream_seed", "teach"]
 
 DATA_KINDS = ("mnist", "random", "teacher")
 INPUTS = ("mnist", "random")
@@ -75,17 +75,6 @@ def random_patterns(n: int, width: int, generator: torch.Generator, dtype: torch
     return (torch.randint(0, 2, (n, width), generator=generator) * 2 - 1).to(dtype)
 
 
-def uniform_teacher(depth: int, width: int, n_input: int, n_output: int, generator: torch.Generator,
-                    dtype: torch.dtype) -> TdlmState:
-    """A teacher's weights J_1..J_L from U(-1, 1), in the state layout with one system (its S empty)."""
-
-    def uniform(*shape: int) -> Tensor:
-        return torch.rand(*shape, generator=generator, dtype=dtype) * 2 - 1
-
-    return TdlmState(torch.empty(depth - 1, 1, width, 0, dtype=dtype), uniform(1, width, n_input),
-                     uniform(depth - 2, 1, width, width), uniform(1, n_output, width))
-
-
 def teach(teacher: TdlmState, images: Tensor) -> tuple[Tensor, Tensor]:
     """The teacher's sign network on images [M, N_0]: its hidden spins [L-1, 1, N, M] (the state
     layout of S) and its +/-1 labels [M, N_L], sgn(J_L S_{L-1} / sqrt(N)) with sgn(0) = +1."""
@@ -115,7 +104,8 @@ def load_scenario(kind: str, inputs: str, *, n_train: int, n_test: int, n_input:
         return Boundaries(train, random_patterns(n_train, n_output, _generator(seed, "train_labels"), dtype),
                           test, random_patterns(n_test, n_output, _generator(seed, "test_labels"), dtype),
                           kind, inputs)
-    weights = uniform_teacher(depth, width, n_input, n_output, _generator(seed, "teacher"), dtype)
+    # A teacher is one U(-1, 1) system of the same architecture on no images (its S is empty).
+    weights = uniform_state(depth, width, 0, n_input, n_output, 1, _generator(seed, "teacher"), dtype)
     hidden, train_labels = teach(weights, train)
     return Boundaries(train, train_labels, test, teach(weights, test)[1], kind, inputs,
                       teacher=weights._replace(S=hidden))
