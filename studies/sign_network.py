@@ -34,6 +34,7 @@ from torch import Tensor
 
 from tdlm_lightning.data import load_binary_mnist
 from tdlm_lightning.io.run_dir import RunDir
+from tdlm_lightning.physics.feedforward import forward
 from tdlm_lightning.physics.state import TdlmState
 
 SMALL_FIELD = 0.1
@@ -53,22 +54,21 @@ def load_run(path: Path, checkpoint: str) -> tuple[TdlmState, object, dict]:
     return state, data, config
 
 
-def hybrid_forward(weights: list[Tensor], images: Tensor, sign_from: int) -> tuple[list[Tensor], list[Tensor]]:
-    """Hidden layers and fields of the network with tanh before layer ``sign_from`` and sign from it on
-    (layers counted from 1; the output field is the last entry of the fields)."""
-    x = images.expand(weights[0].shape[0], -1, -1)
-    hidden, fields = [], []
-    for l, J in enumerate(weights, start=1):
-        h = torch.bmm(x, J.transpose(1, 2))
-        fields.append(h)
-        if l == len(weights):
-            break
-        x = torch.where(h >= 0, 1.0, -1.0).to(h.dtype) if l >= sign_from else torch.tanh(h)
-        hidden.append(x)
-    return hidden, fields
+def hybrid_activations(depth: int, sign_from: int) -> list[str]:
+    """The hidden activations of the network with tanh before layer ``sign_from`` and sign from it on
+    (layers counted from 1; ``sign_from = 1`` is the sign network, ``depth`` the tanh network)."""
+    return ["tanh" if l < sign_from else "sign" for l in range(1, depth)]
 
 
-def accuracy(output_field: Tensor, labels: Tensor) -> Tensor:
+def local_fields(state: TdlmState, images: Tensor, hidden: list[Tensor]) -> list[Tensor]:
+    """The local fields J_l x_{l-1} [R, M, N_l] of every layer, l = 1..L, of a propagated network."""
+    inputs = [images.expand(state.J_in.shape[0], -1, -1), *hidden]
+    return [torch.bmm(x, J.transpose(1, 2)) for x, J in zip(inputs, state.weight_layers())]
+
+
+def exact_accuracy(output_field: Tensor, labels: Tensor) -> Tensor:
+    """The argmax accuracy [R] in float64, so that a printed 3-digit value is the exact share of
+    images (torchmetrics' float32 rounds some shares k/400 the other way)."""
     return (output_field.argmax(-1) == labels.argmax(-1)).double().mean(-1)
 
 
@@ -85,9 +85,10 @@ def report(path: Path, checkpoint: str) -> None:
     L = len(weights)
     images, labels = data.test_images, data.test_labels
     sigma = labels[:, 0] - labels[:, 1]  # +1 for the first digit, -1 for the second
-    tanh_hidden, tanh_fields = hybrid_forward(weights, images, sign_from=L + 1)
-    sign_hidden, _ = hybrid_forward(weights, images, sign_from=1)
-    hybrid_acc = [accuracy(hybrid_forward(weights, images, k)[1][-1], labels) for k in range(1, L + 1)]
+    tanh_hidden, _ = forward(state, images, "tanh")
+    tanh_fields = local_fields(state, images, tanh_hidden)
+    sign_hidden, _ = forward(state, images, "sign")
+    hybrid_acc = [exact_accuracy(forward(state, images, hybrid_activations(L, k))[1], labels) for k in range(1, L + 1)]
     m = config["machine"]
     print(f"{path}: M={config['data']['n_train']} N={m['width']} L={L} T={config['dynamics']['temperature']} "
           f"friction={config['dynamics']['friction']} checkpoint={checkpoint} replicas={weights[0].shape[0]}")

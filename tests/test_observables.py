@@ -248,6 +248,23 @@ def test_sign_network_representations_match_loop(dtype):
     torch.testing.assert_close(field, reps[-1] @ J[2].transpose(1, 2))
 
 
+def test_per_layer_activations_switch_at_the_given_layer():
+    images = torch.where(_uniform(6, 7, seed=31) >= 0, 1.0, -1.0).double()
+    J = [_uniform(2, 3, 7, seed=32), _uniform(2, 2, 3, 3, seed=33), _uniform(2, 2, 3, seed=34)]
+    state = TdlmState(torch.zeros(3, 2, 6, 3, dtype=torch.float64), J[0], J[1], J[2])
+    hidden, field = forward(state, images, ["tanh", "tanh", "sign"])
+    tanh_hidden, _ = forward(state, images, "tanh")
+    for got, want in zip(hidden[:2], tanh_hidden[:2]):
+        torch.testing.assert_close(got, want, rtol=0, atol=0)
+    expected_sign = torch.where(hidden[1] @ J[1][1].transpose(1, 2) >= 0, 1.0, -1.0).double()
+    torch.testing.assert_close(hidden[2], expected_sign, rtol=0, atol=0)
+    torch.testing.assert_close(field, hidden[2] @ J[2].transpose(1, 2), rtol=0, atol=0)
+    with pytest.raises(ValueError, match="one name per hidden layer"):
+        forward(state, images, ["tanh", "sign"])
+    with pytest.raises(ValueError, match="activation must be one of"):
+        forward(state, images, ["tanh", "relu", "sign"])
+
+
 def test_accuracy_counts_argmax_of_the_output_field():
     images = torch.where(_uniform(6, 7, seed=21) >= 0, 1.0, -1.0).double()
     labels = torch.tensor([[1.0, -1.0], [-1.0, 1.0]] * 3, dtype=torch.float64)

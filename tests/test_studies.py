@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import torch
-from sign_network import hybrid_forward, label_correlation
+from sign_network import hybrid_activations, label_correlation, local_fields
 
 from tdlm_lightning.physics.feedforward import forward
 from tdlm_lightning.physics.state import uniform_state
@@ -18,21 +18,19 @@ def _state_and_images(seed: int = 0):
 
 
 def test_hybrid_network_ends_are_the_two_test_networks():
-    state, images = _state_and_images()
-    L = len(state.weight_layers())
-    for sign_from, activation in ((1, "sign"), (L + 1, "tanh")):
-        hidden, fields = hybrid_forward(state.weight_layers(), images, sign_from)
-        expected_hidden, expected_field = forward(state, images, activation)
-        torch.testing.assert_close(fields[-1], expected_field, rtol=0, atol=0)
-        for got, want in zip(hidden, expected_hidden):
-            torch.testing.assert_close(got, want, rtol=0, atol=0)
+    assert hybrid_activations(5, sign_from=1) == ["sign"] * 4
+    assert hybrid_activations(5, sign_from=5) == ["tanh"] * 4
+    assert hybrid_activations(5, sign_from=3) == ["tanh", "tanh", "sign", "sign"]
 
 
-def test_hybrid_network_switches_activation_at_the_given_layer():
+def test_local_fields_are_the_inputs_of_each_activation():
     state, images = _state_and_images(1)
-    hidden, fields = hybrid_forward(state.weight_layers(), images, sign_from=3)
+    hidden, output_field = forward(state, images, hybrid_activations(5, sign_from=3))
+    fields = local_fields(state, images, hidden)
+    assert len(fields) == 5
     torch.testing.assert_close(hidden[1], torch.tanh(fields[1]), rtol=0, atol=0)
-    assert set(hidden[2].unique().tolist()) <= {-1.0, 1.0}
+    torch.testing.assert_close(hidden[2], torch.where(fields[2] >= 0, 1.0, -1.0).double(), rtol=0, atol=0)
+    torch.testing.assert_close(fields[-1], output_field, rtol=0, atol=0)
 
 
 def test_label_correlation_sees_a_copy_and_a_flip():
