@@ -85,10 +85,10 @@ def report(path: Path, checkpoint: str) -> None:
     L = len(weights)
     images, labels = data.test_images, data.test_labels
     sigma = labels[:, 0] - labels[:, 1]  # +1 for the first digit, -1 for the second
-    tanh_hidden, _ = forward(state, images, "tanh")
+    networks = [forward(state, images, hybrid_activations(L, k)) for k in range(1, L + 1)]
+    sign_hidden, tanh_hidden = networks[0][0], networks[-1][0]  # sign from layer 1; tanh throughout
     tanh_fields = local_fields(state, images, tanh_hidden)
-    sign_hidden, _ = forward(state, images, "sign")
-    hybrid_acc = [exact_accuracy(forward(state, images, hybrid_activations(L, k))[1], labels) for k in range(1, L + 1)]
+    hybrid_acc = [exact_accuracy(field, labels) for _, field in networks]
     m = config["machine"]
     print(f"{path}: M={config['data']['n_train']} N={m['width']} L={L} T={config['dynamics']['temperature']} "
           f"friction={config['dynamics']['friction']} checkpoint={checkpoint} replicas={weights[0].shape[0]}")
