@@ -83,12 +83,12 @@ def reference(tmp_path_factory):
     return get
 
 
-# float32 for every kill pattern; float64 on the kill after t_w.
-KILLS = [("float32", [31]), ("float32", [97]), ("float32", [40, 112]), ("float64", [97])]
+# float32: a kill before t_w, a resume through the spawn, a second kill after t_w, a resume to the
+# end; float64: one kill after t_w.
+KILLS = [("float32", [40, 112]), ("float64", [97])]
 
 
-@pytest.mark.parametrize("dtype,kills", KILLS, ids=["f32_before_t_w", "f32_after_t_w", "f32_two_kills",
-                                                    "f64_after_t_w"])
+@pytest.mark.parametrize("dtype,kills", KILLS, ids=["f32_before_and_after_t_w", "f64_after_t_w"])
 def test_killed_and_resumed_run_is_bit_identical(reference, tmp_path, dtype, kills):
     ref = reference(dtype)
     run_dir = tmp_path / "run"
