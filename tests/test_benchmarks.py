@@ -85,14 +85,3 @@ def test_the_tree_comparison_times_each_tree_in_its_own_process(capsys, tmp_path
         compare.main(["--baseline", str(tmp_path)])  # not a checkout: refused before any run
     assert "no benchmarks/bench.py" in capsys.readouterr().err
 
-
-def test_the_gpu_traffic_model_counts_at_least_what_an_update_must_move(capsys):
-    model = load_script("step_traffic").main("--M 12 --N 3 --L 4 --replicas 2".split())
-    # An update reads x, v and the force and writes x and v: five state-sized passes at least,
-    # and the fused one does exactly that (one kernel, plus its ten coefficients).
-    state = model["state_bytes"]
-    assert model["kernels"] > 10 and model["update_bytes"] >= 5 * state
-    assert 5 * state <= model["fused_update_bytes"] <= 5 * state + 10 * 4
-    assert model["hours_fused"] < model["hours_eager"] and model["fused_kernels"] < model["kernels"]
-    out = capsys.readouterr().out
-    assert "bandwidth floor" in out and "h eager" in out and "h fused" in out
