@@ -4,12 +4,16 @@
 from __future__ import annotations
 
 import math
+import platform
+import shutil
+import subprocess
 
 import pytest
 import torch
 from scipy import stats
 
 from conftest import needs_native
+from tdlm_lightning.kernels import build
 from tdlm_lightning.md import fused
 from tdlm_lightning.md.philox import PhiloxStream
 
@@ -56,6 +60,37 @@ def test_the_step_makes_in_its_kernel_the_values_of_the_fill(dtype):
                                  philox=(*key, counter, 1000 + a), noise_std=std)
         assert torch.equal(v, expected)
     assert torch.equal(_values(n, 1000, counter, key, torch.float64), _values(n, 1000, counter, key).double())
+
+
+STREAM_DUMP = r"""
+#include <cstdio>
+#include "philox.h"
+int main() {  // the bits of ranges of the stream that start and end inside groups, under keys past 2^31
+  const unsigned long long starts[] = {0, 5, 1ull << 40}, counters[] = {0, 3, (1ull << 33) + 1};
+  float z[1000];
+  for (unsigned long long first : starts)
+    for (unsigned long long counter : counters) {
+      tdlm::philox::normal_range(z, 1000, first, counter, 0xDEADBEEFu, 42u);
+      for (float v : z) std::printf("%a\n", v);
+    }
+}
+"""
+
+
+@pytest.mark.skipif(platform.machine().lower() not in ("x86_64", "amd64") or shutil.which("c++") is None,
+                    reason="the rounds have an AVX2 form only on x86, built here by the system C++ compiler")
+def test_the_avx2_rounds_give_the_portable_loop_bits(tmp_path):
+    """philox.h's rounds in AVX2 intrinsics and as the portable loop (what NEON and other CPUs run)."""
+    if "avx2" not in build.cpu_flags().split():
+        pytest.skip("this CPU has no AVX2")
+    (tmp_path / "dump.cpp").write_text(STREAM_DUMP)
+    outputs = []
+    for arch in ("-mavx2", "-mno-avx2"):
+        binary = tmp_path / f"dump{arch}"
+        subprocess.run(["c++", "-O2", "-std=c++17", *build.FLAGS, arch, f"-I{build.SOURCES[0].parent}",
+                        str(tmp_path / "dump.cpp"), "-o", str(binary)], check=True)
+        outputs.append(subprocess.run([str(binary)], check=True, capture_output=True, text=True).stdout)
+    assert outputs[0] == outputs[1] and len(outputs[0].split()) == 9000
 
 
 def test_other_counters_and_keys_give_other_values():

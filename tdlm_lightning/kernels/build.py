@@ -19,7 +19,7 @@ from pathlib import Path
 
 import torch
 
-__all__ = ["SOURCES", "KernelBuildError", "cpu_description", "load"]
+__all__ = ["FLAGS", "SOURCES", "KernelBuildError", "cpu_description", "cpu_flags", "load"]
 
 SOURCES = sorted((Path(__file__).resolve().parent / "csrc").glob("*.cpp"))
 FLAGS = ["-O3", "-ffp-contract=off", "-fno-math-errno", "-fopenmp-simd"]
@@ -31,7 +31,7 @@ class KernelBuildError(RuntimeError):
     """The compiled kernels could not be built or loaded here (no compiler, a failed build)."""
 
 
-def _cpu_flags() -> str:
+def cpu_flags() -> str:
     """The CPU's feature flags, as the kernel reads them (/proc/cpuinfo; the platform elsewhere)."""
     try:
         for line in Path("/proc/cpuinfo").read_text().splitlines():
@@ -96,7 +96,7 @@ def load() -> None:
     from torch.utils import cpp_extension
 
     _put_ninja_on_path()
-    cpu = hashlib.sha256(_cpu_flags().encode()).hexdigest()[:8]
+    cpu = hashlib.sha256(cpu_flags().encode()).hexdigest()[:8]
     name = f"tdlm_kernels_{platform.machine().lower()}_{cpu}_{_sources_digest()}"
     try:
         cpp_extension.load(name=name, sources=[str(s) for s in SOURCES],
