@@ -109,7 +109,8 @@ def test_both_scenarios_train_on_both_backends(tiny_config, tmp_path, kind, back
     run = build_run(tiny_config(f"data={kind}", f"machine.backend={backend}", "t_max=0.5"), tmp_path / "run")
     assert (run.cfg.machine.n_input, run.cfg.machine.n_output) == (4, 4)
     summary = execute(run)
-    assert run.machine.force_paths() == {"backend": backend, "first_layer_path": "GEMMs"}
+    forces = "NativeForces" if backend == "native" else "TorchForces"
+    assert run.machine.force_paths() == {"backend": backend, "forces": forces, "first_layer_path": "GEMMs"}
     assert summary["energy_ratio_final"] < 1  # 50 MD steps of cooling lower E from the random start
     assert 0 <= summary["train_accuracy_sign_final"] <= 1
 

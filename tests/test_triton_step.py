@@ -12,42 +12,31 @@ a second, so the shapes are small: a few thousand elements, tens of steps.
 from __future__ import annotations
 
 import copy
-import importlib.util
 import math
-import os
-import subprocess
-import sys
-from pathlib import Path
 from types import SimpleNamespace
 
 import pytest
 import torch
 
-from conftest import needs_native
+from conftest import TRITON_DEVICE as DEVICE
+from conftest import needs_native, rerun_in_interpreter, reruns_in_interpreter
+from conftest import needs_triton as interpreted
 from test_fused_step import _probe, _same
-from tdlm_lightning.kernels import backend, triton_support
+from tdlm_lightning.kernels import backend
 from tdlm_lightning.lightning.machine import ThermalMachine
 from tdlm_lightning.md import LangevinOptimizer, fused, functional
 from tdlm_lightning.md.hyper import parse
-from tdlm_lightning.physics.fused_forces import TritonForces
+from tdlm_lightning.md.philox import stream_words
+from tdlm_lightning.physics.fused_forces import SpinStep, TritonForces
 from tdlm_lightning.physics.hamiltonian import AutogradForces
 from tdlm_lightning.physics.state import TdlmState
 
-HAS_TRITON = importlib.util.find_spec("triton") is not None
-DEVICE = "cpu" if triton_support.interpreted() else "cuda"
-interpreted = pytest.mark.skipif(not (HAS_TRITON and (triton_support.interpreted() or torch.cuda.is_available())),
-                                 reason="runs under TRITON_INTERPRET=1 (test_the_triton_kernels_pass_in_the_interpreter)")
 KEY, COUNTER, FIRST = (0x1234, 0xFEDCBA98), 2**33 + 5, 70  # words past 2^31 and 2^32: every word of the layout
 
 
-@pytest.mark.skipif(not HAS_TRITON, reason="triton is not installed")
-@pytest.mark.skipif(triton_support.interpreted(), reason="this is the run in the interpreter")
+@reruns_in_interpreter
 def test_the_triton_kernels_pass_in_the_interpreter():
-    env = {**os.environ, "TRITON_INTERPRET": "1", "OMP_NUM_THREADS": "1"}
-    done = subprocess.run([sys.executable, "-m", "pytest", "-o", "addopts=", "-q", "-p", "no:cacheprovider", "-rs",
-                           "-W", "ignore::RuntimeWarning", __file__],
-                          cwd=Path(__file__).parent, env=env, capture_output=True, text=True, timeout=600)
-    assert done.returncode == 0 and " passed" in done.stdout, done.stdout[-4000:] + done.stderr[-2000:]
+    rerun_in_interpreter(__file__)
 
 
 def test_backend_triton_without_a_gpu_or_the_interpreter_names_the_key(monkeypatch):
@@ -198,7 +187,108 @@ def test_misuse_of_the_triton_step_is_a_clear_error_before_any_launch():
         ((x, v, g), {"bounds": (1.0, -1.0)}, "bounds"),
         ((x, v, g), {"noise": torch.zeros(8, device=DEVICE), "philox": (1, 2, 3, 4)}, "not both"),
         ((x, v, g), {"philox": (2**32, 0, 0, 0)}, "32-bit"),
+        ((x, v, g), {"philox": (1, 2, 3, 4), "stream": torch.zeros(3, device=DEVICE)}, "int64 tensor"),
     ]
     for args, overrides, message in cases:
         with pytest.raises(RuntimeError, match=message):
             fused.langevin_step_(*args, **{**base, **overrides})
+
+
+def _tile_noise_reference(shape, counter, key, std, dtype):
+    """The spins' tile-layout noise from the CPU stream: spin (s, r, n, m) takes word m % 4 of
+    block 2^60 + ((s R + r) N + n) ceil(M / 4) + m // 4, i.e. the stream's value
+    2^62 + 64 (B // 16) + 16 (m % 4) + B % 16 with B = that block less 2^60."""
+    hidden, R, N, M = shape
+    rows = torch.arange(hidden * R * N).view(-1, 1)
+    m = torch.arange(M).view(1, -1)
+    block = rows * ((M + 3) // 4) + m // 4
+    index = 64 * (block // 16) + 16 * (m % 4) + block % 16
+    values = torch.ops.tdlm.philox_normal_(torch.empty(int(index.max()) + 1, dtype=dtype), 2**62, counter, *key, std)
+    return values[index].view(shape)
+
+
+@interpreted
+@needs_native
+@pytest.mark.parametrize("scheme", ["baoa", "paper"])
+@pytest.mark.parametrize("counter", [7, 2**31 + 5, 2**32 + 5, 2**63 - 3])  # the C++ stream's counters end at 2^63
+def test_the_fused_spin_step_is_the_forces_then_the_step_bit_for_bit(make_state, scheme, counter):
+    """`step_spins` (pass 2 with the spins' update fused in) against the forces' dE/dS followed by
+    the step kernel with the tile-layout noise from the CPU stream as its buffer: every bit of S
+    and v_S, the weights' gradients, and the stream's words untouched (the optimizer advances them)."""
+    key = (0x9E3779B9, 0x7F4A7C15)
+    state, images, labels = make_state(depth=4, replicas=2, n_train=70, width=5, n_input=12, dtype=torch.float32)
+    state = TdlmState(*(t.to(DEVICE) for t in state))
+    images, labels = images.to(DEVICE), labels.to(DEVICE)
+    hyper = parse(dict(dt=0.05, temperature=0.3, friction=0.7, mass=1.0, bounds=(-1.0, 1.0), scheme=scheme))
+    velocity = torch.randn(state.S.shape, generator=torch.Generator().manual_seed(2)).to(DEVICE)
+    coefficients = fused.step_coefficients(hyper.kick, hyper.drift, hyper.damping, hyper.noise_std, hyper.bounds,
+                                           torch.float32, state.S.device)
+    expected = TdlmState(*(t.clone() for t in state)), velocity.clone()
+    forces = TritonForces(expected[0], images, labels)
+    grads = forces(expected[0])[1]
+    noise = _tile_noise_reference(tuple(state.S.shape), counter, key, hyper.noise_std, torch.float32).to(DEVICE)
+    reference_grads = TdlmState(*(g.clone() for g in grads))
+    fused.langevin_step_(expected[0].S.view(-1), expected[1].view(-1), grads.S.reshape(-1), scheme=scheme,
+                         kick=hyper.kick, drift=hyper.drift, damping=hyper.damping, noise=noise.view(-1),
+                         noise_std=hyper.noise_std, bounds=hyper.bounds)
+    stream = stream_words(key, counter, DEVICE)
+    spin_step = SpinStep(coefficients, scheme == "paper", stream.clone())
+    got = TritonForces(state, images, labels).step_spins(state, velocity, spin_step)
+    assert _same(state.S.cpu(), expected[0].S.cpu()) and _same(velocity.cpu(), expected[1].cpu())
+    for name in ("J_in", "J_mid", "J_out"):
+        assert torch.equal(getattr(got, name), getattr(reference_grads, name)), name
+    assert torch.equal(spin_step.stream, stream)
+
+
+@interpreted
+@needs_native
+@pytest.mark.parametrize("counter", [2**31 + 5, 2**32 + 5])
+def test_a_device_counter_past_32_bits_gives_the_cpu_stream(counter):
+    """The stream state read on the device (a counter word >= 2^31 or a high word) makes the C++ values."""
+    out = fused.philox_normal_(torch.empty(300, device=DEVICE), 65, None, (5, 6), 1.0,
+                               stream=stream_words((5, 6), counter, DEVICE)).cpu()
+    assert torch.equal(out, torch.ops.tdlm.philox_normal_(torch.empty(300), 65, counter, 5, 6, 1.0))
+
+
+@interpreted
+def test_the_optimizer_keeps_the_counter_on_the_device_and_checkpoints_it():
+    x = torch.nn.Parameter(torch.zeros(100, device=DEVICE))
+    opt = LangevinOptimizer([x], dt=0.1, temperature=1.0, friction=1.0, bounds=(-1.0, 1.0), fused=True,
+                            capturable=True, generator=torch.Generator(device=DEVICE).manual_seed(1))
+    words = opt.philox_state
+    assert words is not None and words.device == x.device and opt.capturable and opt.fused
+    for _ in range(3):
+        x.grad = torch.zeros_like(x)
+        opt.step()
+    assert opt.philox_state is words and int(words[2]) == 3 == opt.state_dict()["noise_stream"]["counter"]
+    state = opt.state_dict()
+    state["noise_stream"]["counter"] = 2**64 - 1  # the last counter: two's complement on the device
+    opt.load_state_dict(state)
+    assert int(opt.philox_state[2]) == -1 and opt.state_dict()["noise_stream"]["counter"] == 2**64 - 1
+
+
+@interpreted
+def test_graphed_fused_steps_replay_the_eager_trajectory_bit_for_bit(make_state):
+    """The triton backend's whole step (fused spin update, weights' step, device counter) captured
+    once and replayed: the same positions, velocities and counter as eager steps."""
+    from graph_emulation import EmulatedGraphBackend
+    from tdlm_lightning.lightning.cuda_graph import GraphedSteps
+
+    state, images, labels = make_state(depth=3, replicas=2, n_train=24, width=3, n_input=8, dtype=torch.float32)
+    data = SimpleNamespace(train_images=images, train_labels=labels, test_images=images, test_labels=labels)
+    runs = []
+    for graph in (None, GraphedSteps(3, EmulatedGraphBackend())):
+        torch.manual_seed(0)
+        machine = ThermalMachine(width=3, depth=3, n_train=24, n_input=8, n_samples=2, backend="triton").to(DEVICE)
+        machine.set_boundaries(data)
+        machine.graphed_steps = graph
+        optimizer = machine.make_optimizer(capturable=True, generator=torch.Generator(DEVICE).manual_seed(4))
+        assert optimizer.fused and optimizer.capture_key() is not None
+        machine.integrate(11, optimizer)
+        runs.append(([p.detach().clone() for p in machine.parameters()],
+                     [optimizer.state[p]["velocity"].clone() for p in machine.parameters()],
+                     optimizer.state_dict()["noise_stream"]["counter"], graph))
+    (eager_x, eager_v, eager_counter, _), (x, v, counter, graph) = runs
+    assert graph.problem is None and graph.captures == 1
+    assert counter == eager_counter == 11
+    assert all(torch.equal(a, b) for a, b in zip(x + v, eager_x + eager_v))

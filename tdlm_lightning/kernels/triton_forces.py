@@ -26,10 +26,15 @@ import triton.language as tl
 from torch import Tensor
 from torch.library import triton_op, wrap_triton
 
-__all__ = ["BLOCK_IMAGES", "layer_forces_", "layer_norms_", "padded_width"]
+from tdlm_lightning.kernels.triton_step import (INTERPRETED, _block_normals, _drift, _fma, _stream_words,
+                                                _thermostat, check_stream, step_constexprs)
 
-BLOCK_IMAGES = 128
-"""Images per program: each writes its share of dE/dJ, R L (NP^2) M / 128 numbers a step in all."""
+__all__ = ["MAX_WIDTH", "TILES", "TILE_BLOCKS", "compile_variants", "layer_forces_", "layer_forces_step_",
+           "layer_norms_", "padded_width", "tile"]
+
+TILE_BLOCKS = tl.constexpr(2**60)
+"""The first Philox block of the spins' tile-layout noise: far past the blocks of any state's own
+stream values (block j serves values 64 (j // 16) + j % 16 + 16 w), so the two never share a block."""
 
 
 def padded_width(width: int) -> int:
@@ -57,13 +62,12 @@ def _layer(j_ptr, x, y_ptr, y_stride, n_out, n_in, rows, cols, n_cols):
     return J, th, _tile(y_ptr, rows, y_stride, n_out, cols, n_cols, 1)
 
 
-@triton.jit
+@triton.jit(do_not_specialize=["R", "N", "M", "NL"])
 def _norms_kernel(fields_ptr, s_ptr, j_mid_ptr, j_out_ptr, labels_ptr, partial_ptr, R, N, M, NL,
                   HIDDEN: tl.constexpr, NP: tl.constexpr, BM: tl.constexpr):
     r, blk = tl.program_id(0), tl.program_id(1)
     rows, cols = tl.arange(0, NP), blk * BM + tl.arange(0, BM)
-    layers = HIDDEN + 1
-    out = partial_ptr + (r * layers) * tl.num_programs(1) + blk
+    out = partial_ptr + (r * (HIDDEN + 1)) * tl.num_programs(1) + blk
     th = _tanh(_tile(fields_ptr + r * N * M, rows, M, N, cols, M, 1))
     y = _tile(s_ptr + r * N * M, rows, M, N, cols, M, 1)
     res = y - th
@@ -79,49 +83,107 @@ def _norms_kernel(fields_ptr, s_ptr, j_mid_ptr, j_out_ptr, labels_ptr, partial_p
 
 
 @triton.jit
+def _tile_noise(row0, rows, blk, M, stream_ptr, NP: tl.constexpr, BM: tl.constexpr):
+    """The spins' noise of a [NP, BM] tile: spin (row, image m) takes word m % 4 of the stream's
+    Philox block TILE_BLOCKS + row * ceil(M / 4) + m // 4, so each block is made once and feeds
+    four neighbouring images."""
+    k0, k1, counter_lo, counter_hi = _stream_words(stream_ptr)
+    quads = blk * (BM // 4) + tl.arange(0, BM // 4)
+    block = TILE_BLOCKS + (row0 + rows[:, None]).to(tl.int64) * ((M + 3) // 4) + quads[None, :]
+    z0, z1, z2, z3 = _block_normals(block, counter_lo, counter_hi, k0, k1)
+    return tl.reshape(tl.join(tl.join(z0, z2), tl.join(z1, z3)), [NP, BM])  # z0 z1 z2 z3 of each block in a row
+
+
+@triton.jit
+def _update_spins(x, g, v_ptr, s_ptr, offsets, inside, z, coef_ptr, PAPER: tl.constexpr, NOISE: tl.constexpr,
+                  DAMP: tl.constexpr, EMULATE: tl.constexpr, MAGIC: tl.constexpr, BITS: tl.constexpr,
+                  SIGN: tl.constexpr):
+    """The Langevin step of one layer's tile of spins x (force -g) and their velocities, stored in
+    place: `langevin_step_`'s operations in its order, between walls."""
+    kick, h, damping, std = tl.load(coef_ptr), tl.load(coef_ptr + 1), tl.load(coef_ptr + 2), tl.load(coef_ptr + 3)
+    low, high, lo_in, hi_in = tl.load(coef_ptr + 4), tl.load(coef_ptr + 5), tl.load(coef_ptr + 6), tl.load(coef_ptr + 7)
+    inv2w, m2w = tl.load(coef_ptr + 8), tl.load(coef_ptr + 9)
+    v = tl.load(v_ptr + offsets, mask=inside)
+    if PAPER:
+        v = _thermostat(v, v_ptr, offsets, inside, z, damping, std, NOISE, DAMP, EMULATE)
+        v = _fma(g, kick, v, EMULATE)
+        x, v = _drift(x, v, h, low, high, lo_in, hi_in, inv2w, m2w, True, EMULATE, MAGIC, BITS, SIGN)
+    else:
+        v = _fma(g, kick, v, EMULATE)
+        x, v = _drift(x, v, h, low, high, lo_in, hi_in, inv2w, m2w, True, EMULATE, MAGIC, BITS, SIGN)
+        v = _thermostat(v, v_ptr, offsets, inside, z, damping, std, NOISE, DAMP, EMULATE)
+        x, v = _drift(x, v, h, low, high, lo_in, hi_in, inv2w, m2w, True, EMULATE, MAGIC, BITS, SIGN)
+    tl.store(s_ptr + offsets, x, mask=inside)
+    tl.store(v_ptr + offsets, v, mask=inside)
+
+
+@triton.jit(do_not_specialize=["R", "N", "M", "NL"])
 def _forces_kernel(fields_ptr, s_ptr, j_mid_ptr, j_out_ptr, labels_ptr, inverse_ptr, grad_s_ptr, d_first_ptr,
-                   partial_j_ptr, R, N, M, NL, HIDDEN: tl.constexpr, NP: tl.constexpr, BM: tl.constexpr):
+                   partial_j_ptr, v_ptr, coef_ptr, stream_ptr, R, N, M, NL, HIDDEN: tl.constexpr, NP: tl.constexpr,
+                   BM: tl.constexpr, STEP: tl.constexpr, PAPER: tl.constexpr, NOISE: tl.constexpr,
+                   DAMP: tl.constexpr, EMULATE: tl.constexpr, MAGIC: tl.constexpr, BITS: tl.constexpr,
+                   SIGN: tl.constexpr):
+    """Pass 2: dE/dS of every hidden layer, d_1 and the blocks' dE/dJ; with STEP the spins and their
+    velocities take their Langevin step in place instead of dE/dS being written."""
     r, blk = tl.program_id(0), tl.program_id(1)
     rows, cols = tl.arange(0, NP), blk * BM + tl.arange(0, BM)
-    layers = HIDDEN + 1
     inside = (rows[:, None] < N) & (cols[None, :] < M)
+    offsets = rows[:, None] * M + cols[None, :]
     th = _tanh(_tile(fields_ptr + r * N * M, rows, M, N, cols, M, 1))
     x = _tile(s_ptr + r * N * M, rows, M, N, cols, M, 1)
-    g = (x - th) * tl.load(inverse_ptr + r * layers)
-    tl.store(d_first_ptr + r * N * M + rows[:, None] * M + cols[None, :], g * (th * th - 1.0), mask=inside)
+    g = (x - th) * tl.load(inverse_ptr + r * (HIDDEN + 1))
+    tl.store(d_first_ptr + r * N * M + offsets, g * (th * th - 1.0), mask=inside)
     tile = partial_j_ptr + ((r * tl.num_programs(1) + blk) * HIDDEN) * NP * NP + rows[:, None] * NP + rows[None, :]
-    for l in tl.static_range(1, layers):
+    for l in tl.static_range(1, HIDDEN + 1):
         if l < HIDDEN:
             J, th, y = _layer(j_mid_ptr + ((l - 1) * R + r) * N * N, x, s_ptr + (l * R + r) * N * M, M, N, N,
                               rows, cols, M)
         else:
             J, th, y = _layer(j_out_ptr + r * NL * N, x, labels_ptr, M, NL, N, rows, cols, M)
-        g_up = (y - th) * tl.load(inverse_ptr + r * layers + l)
+        g_up = (y - th) * tl.load(inverse_ptr + r * (HIDDEN + 1) + l)
         d = g_up * (th * th - 1.0)
-        down = tl.dot(tl.trans(J), d, input_precision="ieee")
-        grad = grad_s_ptr + ((l - 1) * R + r) * N * M
-        tl.store(grad + rows[:, None] * M + cols[None, :], g + down, mask=inside)
         tl.store(tile + (l - 1) * NP * NP, tl.dot(d, tl.trans(x), input_precision="ieee"))
+        force = g + tl.dot(tl.trans(J), d, input_precision="ieee")
+        layer = ((l - 1) * R + r) * N * M
+        if STEP:
+            z = _tile_noise(((l - 1) * R + r) * N, rows, blk, M, stream_ptr, NP, BM)
+            _update_spins(x, force, v_ptr + layer, s_ptr + layer, offsets, inside, z, coef_ptr, PAPER, NOISE, DAMP,
+                          EMULATE, MAGIC, BITS, SIGN)
+        else:
+            tl.store(grad_s_ptr + layer + offsets, force, mask=inside)
         x, g = y, g_up
 
 
-def _grid(R: int, M: int) -> tuple[int, int]:
-    return R, triton.cdiv(M, BLOCK_IMAGES)
+TILES = {(16, torch.float32): (64, 4), (16, torch.float64): (32, 4), (32, torch.float32): (32, 8)}
+"""(images per program, warps) for each (tile side, dtype): the widest block that compiles without
+register spills for sm_80 and sm_90 (`tdlm_lightning.kernels.triton_compile` checks every variant);
+wider machines use `TorchForces`."""
+MAX_WIDTH = max(side for side, _ in TILES)
 
 
-def _warps(side: int) -> int:
-    """Warps per program: more for the wider tiles, so that they stay in registers."""
-    return 4 if side <= 16 else 8
+def tile(width: int, dtype: torch.dtype) -> tuple[int, int] | None:
+    """(images per program, warps) of a machine of this width (its widest layer, the output's
+    included) and dtype, or None where the kernels have no tile for it."""
+    return TILES.get((padded_width(width), dtype))
+
+
+def _shape(S: Tensor, J_out: Tensor) -> tuple[int, int, int, int, int, int, int]:
+    hidden, R, N, M = S.shape
+    width = max(N, J_out.shape[1])
+    if tile(width, S.dtype) is None:
+        raise RuntimeError(f"triton forces: width {width} in {S.dtype} is beyond the kernels' register tiles "
+                           f"(widths up to {MAX_WIDTH}); use TorchForces")
+    return (hidden, R, N, M, padded_width(width), *tile(width, S.dtype))
 
 
 @triton_op("tdlm_triton::layer_norms_", mutates_args={"partial"})
 def layer_norms_(fields: Tensor, S: Tensor, J_mid: Tensor, J_out: Tensor, labels_t: Tensor, partial: Tensor) -> None:
     """partial [R, L, blocks] <- each block's sum of r^2 per layer; S [L-1, R, N, M], fields [R, N, M],
     J_mid [L-2, R, N, N], J_out [R, NL, N], labels_t [NL, M], all contiguous."""
-    hidden, R, N, M = S.shape
-    side = padded_width(max(N, J_out.shape[1]))
-    wrap_triton(_norms_kernel)[_grid(R, M)](fields, S, J_mid, J_out, labels_t, partial, R, N, M, J_out.shape[1],
-                                            HIDDEN=hidden, NP=side, BM=BLOCK_IMAGES, num_warps=_warps(side))
+    hidden, R, N, M, side, bm, warps = _shape(S, J_out)
+    wrap_triton(_norms_kernel)[(R, triton.cdiv(M, bm))](fields, S, J_mid, J_out, labels_t, partial, R, N, M,
+                                                        J_out.shape[1], HIDDEN=hidden, NP=side, BM=bm,
+                                                        num_warps=warps)
 
 
 @triton_op("tdlm_triton::layer_forces_", mutates_args={"grad_S", "d_first", "partial_J"})
@@ -129,8 +191,55 @@ def layer_forces_(fields: Tensor, S: Tensor, J_mid: Tensor, J_out: Tensor, label
                   grad_S: Tensor, d_first: Tensor, partial_J: Tensor) -> None:
     """grad_S <- dE/dS, d_first [R, N, M] <- d_1, partial_J [R, blocks, L-1, NP, NP] <- each block's
     d_l S_{l-1}^T of layers 2..L, from inverse [R, L] = 1/E (0 where E = 0)."""
-    hidden, R, N, M = S.shape
-    side = padded_width(max(N, J_out.shape[1]))
-    wrap_triton(_forces_kernel)[_grid(R, M)](fields, S, J_mid, J_out, labels_t, inverse, grad_S, d_first, partial_J,
-                                             R, N, M, J_out.shape[1], HIDDEN=hidden, NP=side, BM=BLOCK_IMAGES,
-                                             num_warps=_warps(side))
+    hidden, R, N, M, side, bm, warps = _shape(S, J_out)
+    wrap_triton(_forces_kernel)[(R, triton.cdiv(M, bm))](
+        fields, S, J_mid, J_out, labels_t, inverse, grad_S, d_first, partial_J, S, inverse, inverse, R, N, M,
+        J_out.shape[1], **forces_constexprs(hidden, side, bm, S.dtype, None), num_warps=warps)
+
+
+@triton_op("tdlm_triton::layer_forces_step_", mutates_args={"S", "v_S", "d_first", "partial_J"})
+def layer_forces_step_(fields: Tensor, S: Tensor, J_mid: Tensor, J_out: Tensor, labels_t: Tensor, inverse: Tensor,
+                       v_S: Tensor, coefficients: Tensor, stream: Tensor, d_first: Tensor, partial_J: Tensor,
+                       paper: bool) -> None:
+    """`layer_forces_` with the spins' Langevin step fused in: S and v_S (S's layout) take one step
+    in place from dE/dS (never written out), with `langevin_step_`'s ``coefficients`` and walls,
+    and the noise of the stream ``stream`` = [key0, key1, counter] in the tile layout of `_tile_noise`."""
+    hidden, R, N, M, side, bm, warps = _shape(S, J_out)
+    if v_S.shape != S.shape or v_S.dtype != S.dtype or not v_S.is_contiguous():
+        raise RuntimeError(f"layer_forces_step_: v_S must be contiguous like S {tuple(S.shape)} {S.dtype}, "
+                           f"got {tuple(v_S.shape)} {v_S.dtype}")
+    check_stream(stream, S.device, "layer_forces_step_")
+    wrap_triton(_forces_kernel)[(R, triton.cdiv(M, bm))](
+        fields, S, J_mid, J_out, labels_t, inverse, S, d_first, partial_J, v_S, coefficients, stream, R, N, M,
+        J_out.shape[1], **forces_constexprs(hidden, side, bm, S.dtype, paper), num_warps=warps)
+
+
+def forces_constexprs(hidden: int, side: int, bm: int, dtype: torch.dtype, step: bool | None,
+                      interpreted: bool = INTERPRETED) -> dict:
+    """Pass 2's constexprs: the shape's, and with ``step`` (None: no update; else whether the scheme
+    is the paper's) those of the fused update with the stream's noise."""
+    update = step_constexprs(dtype, bool(step), True, 0 if step is None else 1, True, interpreted)
+    return dict(HIDDEN=hidden, NP=side, BM=bm, STEP=step is not None, PAPER=bool(step), NOISE=update["NOISE"],
+                DAMP=True, EMULATE=update["EMULATE"], MAGIC=update["MAGIC"], BITS=update["BITS"], SIGN=update["SIGN"])
+
+
+def compile_variants() -> list[tuple[str, triton.JITFunction, dict, dict, dict]]:
+    """Every variant the ops launch (at the paper's depth, L = 10): (name, kernel, signature,
+    constexprs, options), for `tdlm_lightning.kernels.triton_compile`."""
+    hidden, variants = 9, []
+    for (side, dtype), (bm, warps) in TILES.items():
+        ptr, tag = ("*fp64" if dtype == torch.float64 else "*fp32"), str(dtype).removeprefix("torch.")
+        sizes = dict(R="i32", N="i32", M="i32", NL="i32")
+        options = dict(num_warps=warps)
+        variants.append((f"layer_norms {tag} side={side} images={bm}", _norms_kernel,
+                         dict(fields_ptr=ptr, s_ptr=ptr, j_mid_ptr=ptr, j_out_ptr=ptr, labels_ptr=ptr,
+                              partial_ptr=ptr, **sizes), dict(HIDDEN=hidden, NP=side, BM=bm), options))
+        signature = dict(fields_ptr=ptr, s_ptr=ptr, j_mid_ptr=ptr, j_out_ptr=ptr, labels_ptr=ptr, inverse_ptr=ptr,
+                         grad_s_ptr=ptr, d_first_ptr=ptr, partial_j_ptr=ptr, v_ptr=ptr, coef_ptr=ptr,
+                         stream_ptr="*i64", **sizes)
+        steps = [("forces", None), ("forces+step baoa", False), ("forces+step paper", True)]
+        for label, step in steps:
+            variants.append((f"layer_{label} {tag} side={side} images={bm}", _forces_kernel,
+                             {**signature, "stream_ptr": ptr if step is None else "*i64"},
+                             forces_constexprs(hidden, side, bm, dtype, step, interpreted=False), options))
+    return variants

@@ -28,28 +28,30 @@ import triton.language as tl
 from torch import Tensor
 from torch.library import triton_op, wrap_triton
 
-__all__ = ["GROUPS_PER_PROGRAM", "langevin_step_", "philox_normal_"]
+__all__ = ["GROUPS_PER_PROGRAM", "check_stream", "compile_variants", "langevin_step_", "philox_normal_", "step_constexprs"]
 
 INTERPRETED = os.environ.get("TRITON_INTERPRET", "0") == "1"
-GROUPS_PER_PROGRAM = 256 if INTERPRETED else 16
+DEVICE_GROUPS, INTERPRETER_GROUPS = 16, 256
+GROUPS_PER_PROGRAM = INTERPRETER_GROUPS if INTERPRETED else DEVICE_GROUPS
 """Groups of 64 stream values per program: 1024 elements on a GPU; 16384 in the interpreter,
 whose cost is per operation on a program's block, not per element."""
 COMPILE = {"enable_fp_fusion": False}
 """Launch options: no a*b+c contraction beyond the explicit fma."""
 
 # Philox4x32-10 constants and the Box-Muller polynomials of csrc/philox.h (exact float32 values).
-M0: tl.constexpr = 0xD2511F53
-M1: tl.constexpr = 0xCD9E8D57
-W0: tl.constexpr = 0x9E3779B9
-W1: tl.constexpr = 0xBB67AE85
-LN2: tl.constexpr = float.fromhex("0x1.62e430p-1")
-HALF_PI: tl.constexpr = float.fromhex("0x1.921fb6p+0")
-LOG_C: tl.constexpr = tuple(float.fromhex(h) for h in ("0x1.c71c72p-4", "0x1.24924ap-3", "0x1.99999ap-3",
-                                                       "0x1.555556p-2"))
-SIN_C: tl.constexpr = tuple(float.fromhex(h) for h in ("0x1.71de3ap-19", "0x1.ae6456p-26", "0x1.a01a02p-13",
-                                                       "0x1.111112p-7", "0x1.555556p-3"))
-COS_C: tl.constexpr = tuple(float.fromhex(h) for h in ("0x1.1eed8ep-29", "0x1.27e4fcp-22", "0x1.a01a02p-16",
-                                                       "0x1.6c16c2p-10", "0x1.555556p-5"))
+# (constexpr objects, not annotations: the compiler reads a global only if its value is a tl.constexpr).
+M0 = tl.constexpr(0xD2511F53)
+M1 = tl.constexpr(0xCD9E8D57)
+W0 = tl.constexpr(0x9E3779B9)
+W1 = tl.constexpr(0xBB67AE85)
+LN2 = tl.constexpr(float.fromhex("0x1.62e430p-1"))
+HALF_PI = tl.constexpr(float.fromhex("0x1.921fb6p+0"))
+LOG_C = tl.constexpr(tuple(float.fromhex(h) for h in ("0x1.c71c72p-4", "0x1.24924ap-3", "0x1.99999ap-3",
+                                                      "0x1.555556p-2")))
+SIN_C = tl.constexpr(tuple(float.fromhex(h) for h in ("0x1.71de3ap-19", "0x1.ae6456p-26", "0x1.a01a02p-13",
+                                                      "0x1.111112p-7", "0x1.555556p-3")))
+COS_C = tl.constexpr(tuple(float.fromhex(h) for h in ("0x1.1eed8ep-29", "0x1.27e4fcp-22", "0x1.a01a02p-16",
+                                                      "0x1.6c16c2p-10", "0x1.555556p-5")))
 
 
 @triton.jit
@@ -118,18 +120,36 @@ def _box_muller(a, b):
 
 
 @triton.jit
-def _group_normals(group0, counter_lo, counter_hi, k0, k1, GROUPS: tl.constexpr):
-    """The stream's values of groups group0 .. group0 + GROUPS - 1, as four [GROUPS, 16] arrays
-    (z_l of lane t of group g is value 64 g + 16 l + t), and the element offsets of lane 0."""
-    g = group0 + tl.arange(0, GROUPS)[:, None].to(tl.int64)
-    t = tl.arange(0, 16)[None, :].to(tl.int64)
-    j = g * 16 + t
-    zero = tl.zeros([GROUPS, 16], dtype=tl.uint32)
-    c0 = (j & 0xFFFFFFFF).to(tl.uint32)
-    c1 = (j >> 32).to(tl.uint32)
+def _stream_words(stream_ptr):
+    """The stream state's words (uint32): key k0, k1 and the step counter's low and high halves,
+    from the int64 tensor [key0, key1, counter] (a counter >= 2^63 is stored in two's complement)."""
+    counter = tl.load(stream_ptr + 2)
+    return (tl.load(stream_ptr).to(tl.uint32), tl.load(stream_ptr + 1).to(tl.uint32),
+            (counter & 0xFFFFFFFF).to(tl.uint32), ((counter >> 32) & 0xFFFFFFFF).to(tl.uint32))
+
+
+@triton.jit
+def _block_normals(block, counter_lo, counter_hi, k0, k1):
+    """The four normals of the stream's Philox blocks ``block`` (an int64 tensor) at this step:
+    z0, z1 from words (0, 1) and z2, z3 from words (2, 3)."""
+    zero = tl.zeros(block.shape, dtype=tl.uint32)
+    c0 = (block & 0xFFFFFFFF).to(tl.uint32)
+    c1 = ((block >> 32) & 0xFFFFFFFF).to(tl.uint32)
     x0, x1, x2, x3 = _philox(c0, c1, zero + counter_lo, zero + counter_hi, k0, k1)
     z0, z1 = _box_muller(x0, x1)
     z2, z3 = _box_muller(x2, x3)
+    return z0, z1, z2, z3
+
+
+@triton.jit
+def _group_normals(group0, stream_ptr, GROUPS: tl.constexpr):
+    """The stream's values of groups group0 .. group0 + GROUPS - 1, as four [GROUPS, 16] arrays
+    (z_l of lane t of group g is value 64 g + 16 l + t: word l of block 16 g + t), and the element
+    offsets of lane 0."""
+    k0, k1, counter_lo, counter_hi = _stream_words(stream_ptr)
+    g = group0 + tl.arange(0, GROUPS)[:, None].to(tl.int64)
+    t = tl.arange(0, 16)[None, :].to(tl.int64)
+    z0, z1, z2, z3 = _block_normals(g * 16 + t, counter_lo, counter_hi, k0, k1)
     return z0, z1, z2, z3, g * 64 + t
 
 
@@ -181,8 +201,8 @@ def _thermostat(v, noise_ptr, i, mask, z, damping, std, NOISE: tl.constexpr, DAM
     return v
 
 
-@triton.jit
-def _step_kernel(x_ptr, v_ptr, g_ptr, noise_ptr, coef_ptr, n, first, group0, counter_lo, counter_hi, k0, k1,
+@triton.jit(do_not_specialize=["n", "first", "group0"])
+def _step_kernel(x_ptr, v_ptr, g_ptr, noise_ptr, coef_ptr, stream_ptr, n, first, group0,
                  PAPER: tl.constexpr, WALLS: tl.constexpr, NOISE: tl.constexpr, DAMP: tl.constexpr,
                  GROUPS: tl.constexpr, EMULATE: tl.constexpr, MAGIC: tl.constexpr, BITS: tl.constexpr,
                  SIGN: tl.constexpr):
@@ -193,7 +213,7 @@ def _step_kernel(x_ptr, v_ptr, g_ptr, noise_ptr, coef_ptr, n, first, group0, cou
     inv2w, m2w = tl.load(coef_ptr + 8), tl.load(coef_ptr + 9)
     group = group0 + tl.program_id(0) * GROUPS
     if NOISE == 1:
-        z0, z1, z2, z3, e0 = _group_normals(group, counter_lo, counter_hi, k0, k1, GROUPS)
+        z0, z1, z2, z3, e0 = _group_normals(group, stream_ptr, GROUPS)
     else:
         e0 = (group + tl.arange(0, GROUPS)[:, None].to(tl.int64)) * 64 + tl.arange(0, 16)[None, :]
         z0 = tl.zeros([GROUPS, 16], dtype=tl.float32)
@@ -220,11 +240,11 @@ def _step_kernel(x_ptr, v_ptr, g_ptr, noise_ptr, coef_ptr, n, first, group0, cou
         tl.store(v_ptr + i, v, mask=mask)
 
 
-@triton.jit
-def _fill_kernel(out_ptr, std_ptr, n, first, group0, counter_lo, counter_hi, k0, k1, GROUPS: tl.constexpr):
+@triton.jit(do_not_specialize=["n", "first", "group0"])
+def _fill_kernel(out_ptr, std_ptr, stream_ptr, n, first, group0, GROUPS: tl.constexpr):
     """out <- the stream's values first .. first + n - 1, times std."""
     std = tl.load(std_ptr)
-    z0, z1, z2, z3, e0 = _group_normals(group0 + tl.program_id(0) * GROUPS, counter_lo, counter_hi, k0, k1, GROUPS)
+    z0, z1, z2, z3, e0 = _group_normals(group0 + tl.program_id(0) * GROUPS, stream_ptr, GROUPS)
     for lane in tl.static_range(4):
         z = z0 if lane == 0 else (z1 if lane == 1 else (z2 if lane == 2 else z3))
         i = e0 + lane * 16 - first
@@ -236,6 +256,15 @@ def _float_traits(dtype: torch.dtype) -> dict:
     if dtype == torch.float64:
         return dict(MAGIC=2.0**52, BITS=tl.uint64, SIGN=1 << 63)
     return dict(MAGIC=2.0**23, BITS=tl.uint32, SIGN=1 << 31)
+
+
+def step_constexprs(dtype: torch.dtype, paper: bool, walls: bool, noise: int, damp: bool,
+                    interpreted: bool = INTERPRETED) -> dict:
+    """The step kernel's constexprs for a launch: ``noise`` 0 (none), 1 (the stream) or 2 (a buffer);
+    with any noise the thermostat damps (``damp`` matters only without it)."""
+    return dict(PAPER=paper, WALLS=walls, NOISE=noise, DAMP=damp or noise != 0,
+                GROUPS=INTERPRETER_GROUPS if interpreted else DEVICE_GROUPS, EMULATE=interpreted and dtype == torch.float32,
+                **_float_traits(dtype))
 
 
 def _stream_grid(n: int, first: int) -> tuple[int, tuple[int]]:
@@ -251,33 +280,72 @@ def _check(t: Tensor, x: Tensor, name: str) -> None:
                            f"on {x.device}, got {t.dtype} {tuple(t.shape)} on {t.device}")
 
 
+def check_stream(stream: Tensor, device: torch.device, op: str) -> None:
+    """A stream state must be the int64 tensor [key0, key1, counter] on the kernels' device."""
+    if stream.dtype != torch.int64 or stream.numel() != 3 or stream.device != device or not stream.is_contiguous():
+        raise RuntimeError(f"{op}: stream must be a contiguous int64 tensor [key0, key1, counter] on {device}, "
+                           f"got {stream.dtype} {tuple(stream.shape)} on {stream.device}")
+
+
 @triton_op("tdlm_triton::langevin_step_", mutates_args={"x", "v"})
-def langevin_step_(x: Tensor, v: Tensor, grad: Tensor, noise: Tensor | None, coefficients: Tensor, key0: int,
-                   key1: int, counter: int, first: int, paper: bool, walls: bool, philox: bool, damp: bool) -> None:
+def langevin_step_(x: Tensor, v: Tensor, grad: Tensor, noise: Tensor | None, coefficients: Tensor, stream: Tensor,
+                   first: int, paper: bool, walls: bool, philox: bool, damp: bool) -> None:
     """x, v <- one step in place (flat contiguous float32/64 tensors alike, x and v apart).
 
     ``coefficients`` (x's dtype and device): kick, drift, damping, noise std, low, high, the
     interior values next to them, 1/(2w), -2w. The noise term is ``noise`` (already scaled), or
-    with ``philox`` values ``first`` on of the stream's step ``counter`` under (key0, key1) times
-    the std, or none (damping only where ``damp``).
+    with ``philox`` values ``first`` on of the stream ``stream`` = [key0, key1, counter] (read on
+    the device, so a CUDA graph replays it) times the std, or none (damping only where ``damp``).
     """
     if x.dtype not in (torch.float32, torch.float64):
         raise RuntimeError(f"langevin_step_: x must be float32 or float64, got {x.dtype}")
     for t, name in ((x, "x"), (v, "v"), (grad, "grad")) + (() if noise is None else ((noise, "noise"),)):
         _check(t, x, name)
+    check_stream(stream, x.device, "langevin_step_")
     if philox and noise is not None:
         raise RuntimeError("langevin_step_: give noise or philox, not both")
     group0, grid = _stream_grid(x.numel(), first if philox else 0)
-    wrap_triton(_step_kernel)[grid](
-        x, v, grad, x if noise is None else noise, coefficients, x.numel(), first if philox else 0, group0,
-        counter & 0xFFFFFFFF, counter >> 32, key0, key1, PAPER=paper, WALLS=walls,
-        NOISE=1 if philox else (0 if noise is None else 2), DAMP=damp, GROUPS=GROUPS_PER_PROGRAM,
-        EMULATE=INTERPRETED and x.dtype == torch.float32, **_float_traits(x.dtype), **COMPILE)
+    mode = 1 if philox else (0 if noise is None else 2)
+    wrap_triton(_step_kernel)[grid](x, v, grad, x if noise is None else noise, coefficients, stream, x.numel(),
+                                    first if philox else 0, group0,
+                                    **step_constexprs(x.dtype, paper, walls, mode, damp), **COMPILE)
 
 
 @triton_op("tdlm_triton::philox_normal_", mutates_args={"out"})
-def philox_normal_(out: Tensor, std: Tensor, first: int, counter: int, key0: int, key1: int) -> None:
-    """out (contiguous float32/64) <- values first .. of the stream's step ``counter``, times std (a 1-element tensor)."""
+def philox_normal_(out: Tensor, std: Tensor, stream: Tensor, first: int) -> None:
+    """out (contiguous float32/64) <- values first .. of the stream ``stream`` = [key0, key1,
+    counter] at its counter, times std (a 1-element tensor)."""
+    check_stream(stream, out.device, "philox_normal_")
     group0, grid = _stream_grid(out.numel(), first)
-    wrap_triton(_fill_kernel)[grid](out, std, out.numel(), first, group0, counter & 0xFFFFFFFF, counter >> 32,
-                                    key0, key1, GROUPS=GROUPS_PER_PROGRAM, **COMPILE)
+    wrap_triton(_fill_kernel)[grid](out, std, stream, out.numel(), first, group0, GROUPS=GROUPS_PER_PROGRAM,
+                                    **COMPILE)
+
+
+def _pointer(dtype: torch.dtype) -> str:
+    return "*fp64" if dtype == torch.float64 else "*fp32"
+
+
+def compile_variants() -> list[tuple[str, triton.JITFunction, dict, dict, dict]]:
+    """Every variant of these kernels that the ops launch on a GPU: (name, kernel, signature,
+    constexprs, options), for `tdlm_lightning.kernels.triton_compile`."""
+    variants = []
+    for index in ("i32", "i64"):  # the offsets of a state beyond 2^31 elements come as int64
+        variants.append((f"langevin_step float32 baoa walls=True noise=philox first:{index}", _step_kernel,
+                         dict(x_ptr="*fp32", v_ptr="*fp32", g_ptr="*fp32", noise_ptr="*fp32", coef_ptr="*fp32",
+                              stream_ptr="*i64", n="i32", first=index, group0=index),
+                         step_constexprs(torch.float32, False, True, 1, True, interpreted=False), {**COMPILE}))
+    for dtype in (torch.float32, torch.float64):
+        ptr, tag = _pointer(dtype), str(dtype).removeprefix("torch.")
+        for paper in (False, True):
+            for walls in (False, True):
+                for mode, damp in ((0, False), (0, True), (1, True), (2, True)):
+                    constexprs = step_constexprs(dtype, paper, walls, mode, damp, interpreted=False)
+                    signature = dict(x_ptr=ptr, v_ptr=ptr, g_ptr=ptr, noise_ptr=ptr, coef_ptr=ptr, stream_ptr="*i64",
+                                     n="i32", first="i32", group0="i32")
+                    name = (f"langevin_step {tag} {'paper' if paper else 'baoa'} walls={walls} "
+                            f"noise={('none', 'philox', 'buffer')[mode]} damp={constexprs['DAMP']}")
+                    variants.append((name, _step_kernel, signature, constexprs, {**COMPILE}))
+        variants.append((f"philox_normal {tag}", _fill_kernel,
+                         dict(out_ptr=ptr, std_ptr=ptr, stream_ptr="*i64", n="i32", first="i32", group0="i32"),
+                         dict(GROUPS=DEVICE_GROUPS), {**COMPILE}))
+    return variants

@@ -15,6 +15,7 @@ from typing import Any
 import torch
 from torch import Tensor
 
+from tdlm_lightning.md.fused import implementation
 from tdlm_lightning.md.philox import PhiloxNoise, PhiloxStream, key_from
 
 __all__ = ["STREAMS", "NoiseSource", "Segment"]
@@ -32,7 +33,9 @@ class NoiseSource:
         if stream not in STREAMS:
             raise ValueError(f"noise must be one of {STREAMS}, got {stream!r}")
         self.generator = generator
-        self.philox: PhiloxStream | None = PhiloxStream(key_from(generator)) if stream == "philox" else None
+        self.philox: PhiloxStream | None = None
+        if stream == "philox":
+            self.restore(PhiloxStream(key_from(generator)))
         self._buffers: dict[torch.dtype, Tensor] = {}
         self._views: tuple[tuple[Segment, ...], list[Tensor]] | None = None
 
@@ -73,20 +76,32 @@ class NoiseSource:
         self._views = (segments, views)
         return views
 
+    def restore(self, philox: PhiloxStream | None) -> None:
+        """Continue ``philox`` (None: the torch stream); where the Triton kernels make the noise its
+        counter lives on the generator's device, so that a CUDA graph can capture the steps."""
+        if philox is not None and implementation(self.generator.device) == "triton":
+            philox.on_device(self.generator.device)
+        self.philox = philox
+
     def philox_step(self, firsts: tuple[int, ...]) -> PhiloxNoise:
         """This step's philox noise for tensors starting at ``firsts`` in the step's stream."""
         assert self.philox is not None
-        return PhiloxNoise(self.philox.key, self.philox.counter, firsts)
+        return self.philox.noise(firsts)
 
     def advance(self) -> None:
         """The step's philox noise is used: the stream moves on to the next counter."""
         assert self.philox is not None
-        self.philox.counter += 1
+        self.philox.advance()
 
     def stream_state(self) -> dict[str, Any] | None:
         """The philox stream's state (None for the torch stream, whose state is the generator's)."""
         return None if self.philox is None else self.philox.state()
 
     def buffers(self) -> list[Tensor]:
-        """The torch stream's buffers (their addresses must stay put for a captured CUDA graph)."""
-        return list(self._buffers.values())
+        """The torch stream's buffers and the philox stream's device state (their addresses must
+        stay put for a captured CUDA graph)."""
+        return list(self._buffers.values()) + self.device_state()
+
+    def device_state(self) -> list[Tensor]:
+        """What a step changes of the stream on the device: the philox counter where it lives there."""
+        return [] if self.philox is None or self.philox.words is None else [self.philox.words]
