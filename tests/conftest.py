@@ -1,11 +1,17 @@
-"""Shared fixtures: small random TDLM states."""
+"""Shared fixtures: small random TDLM states; the Triton tests' rerun in the interpreter."""
 
 from __future__ import annotations
+
+import importlib.util
+import os
+import subprocess
+import sys
+from pathlib import Path
 
 import pytest
 import torch
 
-from tdlm_lightning.kernels import build
+from tdlm_lightning.kernels import build, triton_support
 from tdlm_lightning.physics.state import TdlmState
 
 # The suite's tensors are small: one intra-op thread avoids oversubscribing the 2 CI cores
@@ -24,6 +30,26 @@ def _native_problem() -> str | None:
 NATIVE_PROBLEM = _native_problem()
 needs_native = pytest.mark.skipif(NATIVE_PROBLEM is not None, reason=f"native kernels unavailable: {NATIVE_PROBLEM}")
 """Tests of the compiled CPU kernels: skipped (with the reason) where they do not build."""
+
+
+HAS_TRITON = importlib.util.find_spec("triton") is not None
+TRITON_DEVICE = "cpu" if triton_support.interpreted() else "cuda"
+"""Where the Triton kernels run in this process: CPU tensors under TRITON_INTERPRET=1, else CUDA."""
+needs_triton = pytest.mark.skipif(not (HAS_TRITON and (triton_support.interpreted() or torch.cuda.is_available())),
+                                  reason="runs under TRITON_INTERPRET=1 (the file's rerun in the interpreter)")
+"""Tests of Triton kernels: they run in the interpreter's rerun of their file, or on a CUDA device."""
+reruns_in_interpreter = pytest.mark.skipif(not HAS_TRITON or triton_support.interpreted(),
+                                           reason="triton is not installed, or this is the run in the interpreter")
+
+
+def rerun_in_interpreter(test_file: str) -> None:
+    """Run ``test_file`` again in a subprocess with TRITON_INTERPRET=1, which must be set before the
+    kernels are first imported, and assert that its tests pass there."""
+    env = {**os.environ, "TRITON_INTERPRET": "1", "OMP_NUM_THREADS": "1"}
+    done = subprocess.run([sys.executable, "-m", "pytest", "-o", "addopts=", "-q", "-p", "no:cacheprovider", "-rs",
+                           "-W", "ignore::RuntimeWarning", test_file],
+                          cwd=Path(test_file).parent, env=env, capture_output=True, text=True, timeout=600)
+    assert done.returncode == 0 and " passed" in done.stdout, done.stdout[-4000:] + done.stderr[-2000:]
 
 
 def run_langevin(opt, x: torch.Tensor, dudx, steps: int) -> None:
