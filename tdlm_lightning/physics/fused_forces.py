@@ -1,6 +1,7 @@
 """TritonForces: the closed-form forces with the hidden layers' passes fused (`kernels.triton_forces`).
 
-Per call: the first layer's fields as a GEMM with the images (`DenseFirstLayer`), pass 1 (every
+Per call: the first layer's fields as a GEMM with the images (`physics.first_layer`: three
+exact bf16 pieces on tensor cores in float32 where the images allow it), pass 1 (every
 layer's squared residual norm per block of images), E_l = sqrt of their sum, pass 2 (dE/dS of
 every hidden layer, d_1 and the blocks' shares of dE/dJ of the upper layers), and the first
 layer's weight gradient as a GEMM with the images. Each pass reads the spins once, where the
@@ -21,7 +22,8 @@ import torch
 from torch import Tensor
 
 from tdlm_lightning.kernels import triton_support
-from tdlm_lightning.physics.hamiltonian import DenseFirstLayer, empty_grads
+from tdlm_lightning.physics.first_layer import SplitFirstLayer, first_layer
+from tdlm_lightning.physics.hamiltonian import empty_grads
 from tdlm_lightning.physics.state import TdlmState
 
 __all__ = ["SpinStep", "TritonForces"]
@@ -47,6 +49,11 @@ class TritonForces:
         kernels = triton_support.kernels_forces()
         return kernels.tile(max(state.S.shape[2], state.J_out.shape[1]), state.S.dtype) is not None
 
+    @property
+    def first_layer_path(self) -> str:
+        """How the first layer's products run (recorded in run.json and checkpoints)."""
+        return "bf16 split GEMMs" if isinstance(self.first, SplitFirstLayer) else "GEMMs"
+
     def __init__(self, state: TdlmState, images: Tensor, labels: Tensor, grads: TdlmState | None = None) -> None:
         kernels = triton_support.kernels_forces()
         n_hidden, R, N, M = state.S.shape
@@ -58,7 +65,7 @@ class TritonForces:
         side = kernels.padded_width(max(N, n_out))
         blocks = -(-M // kernels.tile(max(N, n_out), S.dtype)[0])
         self.grads = empty_grads(state) if grads is None else grads
-        self.first = DenseFirstLayer(images, R * N)
+        self.first = first_layer(images, R * N)  # on bf16 tensor cores where that is exact
         self.labels_t = labels.T.contiguous()
         self.fields = S.new_empty(R * N, M)
         self.d_first = S.new_empty(R * N, M)
