@@ -25,14 +25,13 @@ from torch import Tensor, nn
 from tdlm_lightning.kernels.backend import Backend, resolve
 from tdlm_lightning.physics.native_forces import NativeForces
 from tdlm_lightning.lightning.cuda_graph import GraphedSteps, StepProgram
+from tdlm_lightning.lightning.spin_update import handed_over, step_gradients
 from tdlm_lightning.md import LangevinOptimizer
 from tdlm_lightning.md.clock import md_steps
-from tdlm_lightning.md.fused import step_coefficients
-from tdlm_lightning.md.hyper import parse
 from tdlm_lightning.md.packing import pack, packed_empty_like, span
 from tdlm_lightning.md.schedule import Protocol, TemperatureSchedule
 from tdlm_lightning.physics.feedforward import accuracy
-from tdlm_lightning.physics.fused_forces import SpinStep, TritonForces
+from tdlm_lightning.physics.fused_forces import TritonForces
 from tdlm_lightning.physics.hamiltonian import AutogradForces, Forces, TorchForces
 from tdlm_lightning.physics.state import REPLICA_DIM, TdlmState, uniform_state
 
@@ -225,10 +224,10 @@ class ThermalMachine(L.LightningModule):
     def make_optimizer(self, **options: Any) -> LangevinOptimizer:
         """The Langevin integrator of this machine's dynamics; ``options`` go to LangevinOptimizer
         (e.g. ``capturable=True``). The update is the compiled one where the backend is native or triton."""
-        hp = self.hparams
         if "fused" not in options and self.backend_choice is not None:
-            choice = self.backend_choice  # the triton step is capturable, the native one runs on CPU only
-            options["fused"] = choice.fused and (choice.name == "triton" or not options.get("capturable", False))
+            choice = self.backend_choice  # the triton step is capturable, the native one is not:
+            options["fused"] = choice.fused and (choice.name == "triton" or not options.get("capturable"))
+        hp = self.hparams
         return LangevinOptimizer(
             self.parameters(), dt=hp.dt, temperature=self.protocol.temperature(0), friction=hp.friction, mass=hp.mass,
             bounds=WALLS, scheme=hp.scheme, init_velocity=hp.init_velocity, **options,
@@ -266,45 +265,23 @@ class ThermalMachine(L.LightningModule):
         return self.integrator.param_groups[0]["temperature"]
 
     def _set_grads(self, grads: TdlmState) -> None:
-        """dH/dx as the parameters' .grad (the force buffers persist: usually already in place; None
-        freezes a parameter for the optimizer's step)."""
+        """dH/dx as the parameters' .grad (persistent buffers, usually in place; None freezes one)."""
         for p, g in zip((self.S, self.J_in, self.J_mid, self.J_out), grads):
             if p.grad is not g:
                 p.grad = g
 
-    def _spin_step(self, optimizer: Any) -> SpinStep | None:
-        """The spins' step for `TritonForces.step_spins` where the update of S can be fused into the
-        force pass (the triton backend's fused optimizer on the philox stream, at kT > 0), else None."""
-        raw = getattr(optimizer, "optimizer", optimizer)  # through Lightning's wrapper
-        if not (isinstance(self.force_field(), TritonForces) and isinstance(raw, LangevinOptimizer) and raw.fused
-                and raw.philox_state is not None and len(raw.param_groups) == 1):
-            return None
-        hyper = parse(raw.param_groups[0])
-        if hyper.noise_std == 0 or hyper.bounds != WALLS:
-            return None
-        return SpinStep(step_coefficients(hyper.kick, hyper.drift, hyper.damping, hyper.noise_std, hyper.bounds,
-                                          self.S.dtype, self.S.device), hyper.scheme == "paper", raw.philox_state)
-
     def _step(self, optimizer: Any, forces: Any) -> None:
-        """One MD step: the forces, then the update (with the spins' update fused into the forces' pass
-        where `_spin_step` allows, the optimizer then moving the weights only)."""
-        spin_step = self._spin_step(optimizer)
-        if spin_step is None:
-            self._set_grads(forces()[1])
-        else:
-            raw = getattr(optimizer, "optimizer", optimizer)
-            grads = self.force_field().step_spins(self.state, raw.state[self.S]["velocity"], spin_step)
-            self._set_grads(grads._replace(S=None))
+        """One MD step: the forces, then the update (the spins' fused into the forces' pass, `spin_update`)."""
+        self._set_grads(step_gradients(self.force_field(), optimizer, self.state, WALLS, forces))
         optimizer.step()
 
     def _run_steps(self, n_steps: int, optimizer: torch.optim.Optimizer) -> None:
         """n_steps MD steps with no bookkeeping (what a CUDA graph captures)."""
-        field = self.force_field()
         for _ in range(n_steps):
-            self._step(optimizer, lambda: field(self.state))
+            self._step(optimizer, lambda: self.force_field()(self.state))
 
     def _eager_step(self, optimizer: Any) -> None:
-        """One MD step (from the cached forces, which observers usually computed, unless fused)."""
+        """One MD step (from the cached forces unless fused: observers usually computed them)."""
         self._step(optimizer, self.forces)
         self.md_step += 1
         if self.temperature_schedule is not None:
@@ -343,14 +320,13 @@ class ThermalMachine(L.LightningModule):
     def _graph_program(self, optimizer: torch.optim.Optimizer) -> StepProgram:
         """This machine's steps as a `StepProgram` for `GraphedSteps`."""
         forces = self.force_field()
-        # The gradients as a step hands them over, so that the layout the key records is the steps'.
-        self._set_grads(forces.grads if self._spin_step(optimizer) is None else forces.grads._replace(S=None))
+        self._set_grads(handed_over(forces, optimizer, self.S, WALLS))  # the layout the key then records
         key = getattr(optimizer, "capture_key", lambda: None)()
         params = list(self.parameters())
         stream = getattr(optimizer, "philox_state", None)  # the counter a captured step advances on the device
+        tensors = [p.data for p in params] + [optimizer.state[p]["velocity"] for p in params]
         return StepProgram(run=lambda n: self._run_steps(n, optimizer),
-                           tensors=[p.data for p in params] + [optimizer.state[p]["velocity"] for p in params]
-                           + ([] if stream is None else [stream]),
+                           tensors=tensors if stream is None else [*tensors, stream],
                            generator=optimizer.generator,
                            key=None if key is None else (key, id(forces)))
 
@@ -392,14 +368,18 @@ class ThermalMachine(L.LightningModule):
     def on_save_checkpoint(self, checkpoint: dict[str, Any]) -> None:
         checkpoint["tdlm"] = {"md_step": self.md_step, "n_replicas": self.n_replicas, **self.force_paths()}
 
-    def on_load_checkpoint(self, checkpoint: dict[str, Any]) -> None:
+    def check_settings(self, checkpoint: dict[str, Any]) -> None:
+        """Refuse a checkpoint made with other settings: only t_max and the backend may change."""
         saved = checkpoint.get("hyper_parameters", {})
-        free = ("t_max", "backend")  # a backend change is warned about below (round-off, not physics)
+        free = ("t_max", "backend")  # a backend change is warned about on load (round-off, not physics)
         changed = sorted(k for k in self.hparams if k not in free and saved.get(k) != self.hparams[k])
         if changed:
             detail = ", ".join(f"{k}: checkpoint {saved.get(k)!r} vs config {self.hparams[k]!r}" for k in changed)
             raise ValueError(f"the checkpoint was made with other settings ({detail}); only t_max and the backend "
                              "may change when resuming")
+
+    def on_load_checkpoint(self, checkpoint: dict[str, Any]) -> None:
+        self.check_settings(checkpoint)
         meta = checkpoint["tdlm"]
         self.md_step = self.resumed_at_step = meta["md_step"]
         if meta["n_replicas"] != self.n_replicas:
