@@ -1,33 +1,155 @@
 #!/usr/bin/env bash
-# The prepared GPU check: about 7 minutes on one H100/H200 through the device tool; never in CI.
-# Not yet run on a GPU.
+# The GPU check: the Triton kernels compiled, checked against the CPU's numbers, timed kernel by
+# kernel and step by step against the model (benchmarks/step_traffic.py), in one run of at most
+# 8 minutes (GPU_CHECK_SECONDS, default 470, bounds the whole run; each section also has a cap).
 #
-# Prepare once, here, in the repository root: the device machine has PyTorch (with Triton),
-# Lightning and pytest but not Hydra or mlxtend, and reaches no registry.
-#   echo /.whl/ >> .git/info/exclude
-#   python3 -m pip wheel -q --no-deps -w .whl hydra-core==1.3.8 omegaconf==2.3.1 \
+#   bash benchmarks/gpu_check.sh              # from the repository root, on a machine with an NVIDIA GPU
+#   bash benchmarks/gpu_check.sh --cpu-dry-run   # the same flow on CPU at tiny sizes (Triton's interpreter)
+#
+# Needs Python (PYTHON, default python3) with a CUDA build of torch (with Triton), lightning and
+# pytest; no C++ compiler (the CPU reference is benchmarks/gpu_reference.pt, made by
+# benchmarks/make_gpu_reference.py). Hydra and mlxtend, which the train.py path and the config
+# tests need, are installed from the wheels in .whl/ where that folder exists; to make it on a
+# machine that reaches PyPI:
+#   python3 -m pip wheel --no-deps -w .whl hydra-core==1.3.8 omegaconf==2.3.1 \
 #       antlr4-python3-runtime==4.9.3 mlxtend==0.25.0
-# Then one device call:  command "bash benchmarks/gpu_check.sh", carry [".whl"], timeout_s 540.
-# Everything printed is also in $OUT/gpu_check.log; the scaling rows in $OUT/gpu_scaling.json.
+# A missing package or a failed section is reported, and the next section runs.
+#
+# Output (OUT, default gpu_check_out/): gpu_check.log (all that is printed), sections.jsonl (how
+# each section ended), compile.json, kernel_timings.json, gpu_scaling.json, train_path.json; the
+# JSON files are rewritten after every row, so a run cut short keeps what it measured.
 set -uo pipefail
-OUT=${OUT:-gpu_check_out}
-mkdir -p "$OUT"
-export PYTHONUNBUFFERED=1 PYTHONPATH="$PWD${PYTHONPATH:+:$PYTHONPATH}"
-if [ -d .whl ]; then
-  python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --target /tmp/site .whl/*.whl || exit 1
-  export PYTHONPATH="$PYTHONPATH:/tmp/site"
+
+DRY=0
+if [ "${1:-}" = "--cpu-dry-run" ]; then
+  DRY=1
+elif [ $# -gt 0 ]; then
+  echo "usage: bash benchmarks/gpu_check.sh [--cpu-dry-run]" >&2
+  exit 2
 fi
+PYTHON=${PYTHON:-python3}
+OUT=${OUT:-gpu_check_out}
+TOTAL=${GPU_CHECK_SECONDS:-470}
+DEADLINE=$((SECONDS + TOTAL))
+mkdir -p "$OUT"
+: > "$OUT/sections.jsonl"
+export PYTHONUNBUFFERED=1 PYTHONPATH="$PWD${PYTHONPATH:+:$PYTHONPATH}"
+if [ "$DRY" = 1 ]; then
+  export TRITON_INTERPRET=1 CUDA_VISIBLE_DEVICES=""
+  DRY_FLAG=(--cpu-dry-run)
+else
+  DRY_FLAG=()
+fi
+
+# section NAME CAP COMMAND...: run COMMAND for at most CAP seconds and what is left of the run.
+section() {
+  local name=$1 cap=$2 left status rc start
+  shift 2
+  left=$((DEADLINE - SECONDS))
+  if [ "$left" -lt 10 ]; then
+    echo "== $name: skipped, the run's $TOTAL s are spent"
+    printf '{"section": "%s", "status": "skipped: no time left", "seconds": 0}\n' "$name" >> "$OUT/sections.jsonl"
+    return
+  fi
+  [ "$cap" -gt "$left" ] && cap=$left
+  echo "== $name (at most $cap s)"
+  start=$SECONDS
+  # timeout's signal must reach the Python process itself (a run's SIGTERM handler outlives a
+  # parent shell): commands run directly, the functions below in a child bash that execs at the end.
+  if declare -F "$1" > /dev/null; then
+    timeout --kill-after=5 "$cap" bash -c '"$@"' "$name" "$@"
+  else
+    timeout --kill-after=5 "$cap" "$@"
+  fi
+  rc=$?
+  case $rc in
+    0) status=ok ;;
+    124 | 137) status="cut at $cap s" ;;
+    *) status="failed (exit $rc)" ;;
+  esac
+  echo "== $name: $status after $((SECONDS - start)) s"
+  printf '{"section": "%s", "status": "%s", "seconds": %d}\n' "$name" "$status" $((SECONDS - start)) \
+    >> "$OUT/sections.jsonl"
+}
+
+install_wheels() {
+  local site=${TMPDIR:-/tmp}/tdlm_gpu_check_site
+  if ! ls .whl/*.whl > /dev/null 2>&1; then
+    echo "no .whl/ folder: Hydra and mlxtend are used only if already installed"
+    return
+  fi
+  if "$PYTHON" -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --target "$site" .whl/*.whl; then
+    export PYTHONPATH="$PYTHONPATH:$site"
+    echo "installed from .whl/: $(cd .whl && echo *.whl)"
+  else
+    echo "installing the wheels of .whl/ failed: the sections that need them report it"
+  fi
+}
+
+versions() {
+  command -v nvidia-smi > /dev/null && nvidia-smi --query-gpu=name,memory.total,driver_version,clocks.max.sm \
+    --format=csv || echo "nvidia-smi: not found"
+  exec "$PYTHON" - <<'EOF'
+import importlib, platform
+print("python", platform.python_version(), platform.machine())
+for name in ("torch", "triton", "lightning", "pytest", "hydra", "omegaconf", "mlxtend", "numpy"):
+    try:
+        print(f"{name:10s} {getattr(importlib.import_module(name), '__version__', '?')}")
+    except Exception as error:  # a missing package is reported, not fatal
+        print(f"{name:10s} MISSING ({type(error).__name__}: {error})")
+import torch
+if torch.cuda.is_available():
+    p = torch.cuda.get_device_properties(0)
+    print(f"GPU: {p.name}, {p.total_memory / 2**30:.1f} GiB, sm_{p.major}{p.minor}, {p.multi_processor_count} SMs, "
+          f"CUDA {torch.version.cuda}")
+else:
+    print("GPU: none visible to torch")
+EOF
+}
+
+compile_report() {
+  local archs=() local_arch arch
+  local_arch=$("$PYTHON" -c "import torch; c = torch.cuda.get_device_capability() if torch.cuda.is_available() \
+else None; print('' if c is None else c[0] * 10 + c[1])" 2> /dev/null)
+  [ -n "$local_arch" ] && archs=("$local_arch")  # the local GPU's first: the section may be cut
+  for arch in 90 80; do [ "$arch" = "$local_arch" ] || archs+=("$arch"); done
+  # The compiler, not the interpreter: it runs on CPU for any target.
+  exec env -u TRITON_INTERPRET "$PYTHON" -m tdlm_lightning.kernels.triton_compile --arch "${archs[@]}" \
+    --json "$OUT/compile.json"
+}
+
+correctness() {
+  # On a GPU the tests run the compiled kernels; their reruns in the interpreter are left out.
+  # One line per test (-v), so that a section cut short still shows what passed.
+  # A dry run takes the reference file and the graph tests (the step tests run in the suite).
+  local files=(tests/test_gpu_reference.py tests/test_triton_step.py tests/test_cuda_graph.py)
+  [ "${TRITON_INTERPRET:-0}" = 1 ] && files=(tests/test_gpu_reference.py tests/test_cuda_graph.py)
+  exec "$PYTHON" -m pytest -v --tb=short -p no:cacheprovider -rs -o addopts= -k "not interpreter" "${files[@]}"
+}
+
+export PYTHON OUT
+export -f versions compile_report correctness
 {
-  nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv
-  python3 -c "import torch, triton, lightning; print('torch', torch.__version__, '| triton', triton.__version__, \
-'| lightning', lightning.__version__)"
-  echo "== 1. correctness on the GPU against the CPU reference: the Triton step bit for bit (float32 and float64,"
-  echo "   walls, NaNs), its noise = the CPU philox stream, kT and wall density, exact resume, fused forces = autograd;"
-  echo "   CUDA graphs of the torch path bit for bit against eager steps; observables on CUDA"
-  timeout 200 python3 -m pytest -q -p no:cacheprovider -rs -k "not interpreter" tests/test_triton_step.py
-  timeout 100 python3 -m pytest -q -p no:cacheprovider -rs -k cuda tests/test_cuda_graph.py tests/test_observables.py
-  echo "== 2. steps/s at M=2000 N=10 L=10 for 16, 160, 600 replicas, and N=40, 100, 1000 (16 replicas):"
-  echo "   backend triton (fused) and torch (graphed, TF32); the Fig. 3 projection from the measured rate"
-  timeout 220 python3 benchmarks/gpu_scaling.py --steps 300 --backends triton torch --tf32 --cuda-graph \
-      --graph-steps 50 --out "$OUT/gpu_scaling.json"
+  echo "GPU check: $(date -u +%FT%TZ), at most $TOTAL s$([ "$DRY" = 1 ] && echo ', CPU dry run')"
+  install_wheels
+  section "versions" 20 versions
+  section "compile report (registers, spills, shared memory, compile time)" 90 compile_report
+  section "correctness (reference file, step, noise, forces, kT and walls, CUDA graphs)" 130 correctness
+  if [ "$DRY" = 1 ]; then
+    section "kernel timings" 60 "$PYTHON" benchmarks/kernel_timings.py "${DRY_FLAG[@]}" --replicas 2 --steps 1 \
+      --out "$OUT/kernel_timings.json"
+    section "steps/s, eager and graphed, both backends" 120 "$PYTHON" benchmarks/gpu_scaling.py "${DRY_FLAG[@]}" \
+      --steps 2 --cuda-graph --out "$OUT/gpu_scaling.json"
+    section "train.py path" 55 "$PYTHON" benchmarks/gpu_scaling.py "${DRY_FLAG[@]}" --train-path --replicas 2 \
+      --steps 2 --backends torch --out "$OUT/train_path.json"
+  else
+    section "kernel timings at 160 replicas (4 vs 8 warps)" 60 "$PYTHON" benchmarks/kernel_timings.py \
+      --replicas 160 --steps 50 --out "$OUT/kernel_timings.json"
+    section "steps/s at 16, 40, 80, 160, 600 replicas, eager and graphed, both backends" 120 \
+      "$PYTHON" benchmarks/gpu_scaling.py --steps 300 --cuda-graph --out "$OUT/gpu_scaling.json"
+    section "train.py path at 160 replicas" 55 "$PYTHON" benchmarks/gpu_scaling.py --train-path --replicas 160 \
+      --steps 300 --cuda-graph --backends triton --out "$OUT/train_path.json"
+  fi
+  echo "GPU check done in $SECONDS s; sections:"
+  cat "$OUT/sections.jsonl"
 } 2>&1 | tee "$OUT/gpu_check.log"

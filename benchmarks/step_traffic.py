@@ -11,9 +11,9 @@ Two GPU paths:
   in the GPU's passes (`walls.DEVICE_CHUNK`), so the kernel count is the GPU's;
 * the fused path (``machine.backend=triton``), counted from the shapes, per MD step:
   K1 the first-layer fields J_1 S_0^T (a GEMM), K2 ``layer_norms_`` (pass 1), K3 E and 1/E
-  (three tiny ops), K4 ``layer_forces_step_`` (pass 2 with the Langevin update of S and its
+  (four tiny ops), K4 ``layer_forces_step_`` (pass 2 with the Langevin update of S and its
   Philox noise fused in), K5 the first-layer weight gradient d_1 S_0 (a GEMM), K6 the blocks'
-  dE/dJ summed (two small ops), K7 ``langevin_step_`` over the packed J's, K8 the device-side
+  dE/dJ summed (three small ops), K7 ``langevin_step_`` over the packed J's, K8 the device-side
   Philox counter advanced.
 
 The first layer's two GEMMs (2 R N M N0 FLOPs each) run in one of three ways: fp32 on the CUDA
@@ -52,7 +52,12 @@ PAPER_STEPS = 50_000_000
 FIG3 = dict(M=2000, N=10, L=10, replicas=160)
 PIXELS = 784
 CLASSES = 2
-BLOCK_IMAGES = 128
+BLOCK_IMAGES = 64
+"""Images per program of the fused passes (`kernels.triton_forces.TILES`, float32 at tile side 16)."""
+E_OPS = 4
+"""E = sqrt(sum of the blocks' r^2) and 1/E (0 where E = 0): sum, sqrt, reciprocal, nan_to_num."""
+DJ_OPS = 3
+"""The blocks' dE/dJ summed, then copied into the gradients of J_mid and J_out."""
 FIRST_LAYER = ("fp32", "tf32", "split")
 DEVICES = (1, 2, 4)
 FLOAT32 = 4
@@ -184,14 +189,14 @@ def _gemm(key: str, name: str, read: float, written: float, product: float, spli
 
 
 def fused_kernels(replicas: int, N: int, M: int, L: int, first_layer: str = "split", scheme: str = "baoa",
-                  gemm_pixels: int = PIXELS, classes: int = CLASSES) -> list[Kernel]:
+                  gemm_pixels: int = PIXELS, classes: int = CLASSES, block_images: int = BLOCK_IMAGES) -> list[Kernel]:
     """The fused path's kernels of one MD step (float32 state), counted from the shapes; the first
     layer's GEMMs run over ``gemm_pixels`` of the 784 pixels (all, or the ones not constant)."""
     if first_layer not in FIRST_LAYER:
         raise ValueError(f"first_layer must be one of {FIRST_LAYER}, got {first_layer!r}")
     R, e, hidden = replicas, FLOAT32, L - 1
-    NP, blocks = padded_width(max(N, classes)), math.ceil(M / BLOCK_IMAGES)
-    tile = R * NP * blocks * BLOCK_IMAGES  # lanes of one layer's tiles over all replicas
+    NP, blocks = padded_width(max(N, classes)), math.ceil(M / block_images)
+    tile = R * NP * blocks * block_images  # lanes of one layer's tiles over all replicas
     S, layer, J_in, product = hidden * R * N * M, R * N * M, R * N * PIXELS, R * N * M * gemm_pixels
     J_up = (L - 2) * R * N * N + R * classes * N
     image_bytes = 2 if first_layer == "split" else e  # +/-1 is exact in bf16
@@ -203,14 +208,14 @@ def fused_kernels(replicas: int, N: int, M: int, L: int, first_layer: str = "spl
         _gemm("K1", "fields J_1 S_0^T", J_in * e + images, layer * e, product, J_in, first_layer),
         Kernel("K2", "layer_norms_", (layer + S) * e + J_up * e + labels, partial,
                fma=hidden * tile * NP, fp32_ops=L * tile * NORM, int_ops=L * tile * ADDRESS_INT),
-        Kernel("K3", "E, 1/E", partial + 2 * inverse, 2 * inverse, fp32_ops=partial / e, launches=3),
+        Kernel("K3", "E, 1/E", partial + 2 * inverse, 2 * inverse, fp32_ops=partial / e, launches=E_OPS),
         Kernel("K4", "layer_forces_step_", (layer + 2 * S + J_up) * e + labels + inverse,
                (2 * S + layer) * e + partial_J,
                fma=3 * hidden * tile * NP,
                fp32_ops=L * tile * FORCE + hidden * tile * (UPDATE[scheme] + BOX_MULLER),
                int_ops=hidden * tile * (UPDATE_INT[scheme] + PHILOX_INT + 4 * ADDRESS_INT) + L * tile * ADDRESS_INT),
         _gemm("K5", "grad J_1 = d_1 S_0", layer * e + images, J_in * e, product, layer, first_layer),
-        Kernel("K6", "grad J_mid, J_out", partial_J + J_up * e, J_up * e, fp32_ops=partial_J / e, launches=2),
+        Kernel("K6", "grad J_mid, J_out", partial_J + J_up * e, J_up * e, fp32_ops=partial_J / e, launches=DJ_OPS),
         Kernel("K7", "langevin_step_ (J)", 3 * J * e, 2 * J * e, fp32_ops=J * (UPDATE[scheme] + BOX_MULLER),
                int_ops=J * (UPDATE_INT[scheme] + PHILOX_INT + 5 * ADDRESS_INT)),
         Kernel("K8", "Philox counter + 1", 8, 8),
@@ -324,6 +329,7 @@ def _parse(argv: list[str] | None) -> tuple[argparse.Namespace, tuple[Gpu, ...],
     parser.add_argument("--scheme", choices=sorted(UPDATE), default="baoa")
     parser.add_argument("--gemm-pixels", type=int, default=PIXELS,
                         help="pixels in the first layer's GEMMs (fewer where constant pixels leave them)")
+    parser.add_argument("--block-images", type=int, default=BLOCK_IMAGES, help="images per program of the passes")
     parser.add_argument("--steps", type=float, default=PAPER_STEPS, help="MD steps of the projected run")
     parser.add_argument("--h100-bandwidth", type=float, default=H100.spec_bandwidth, help="bytes/s (spec)")
     parser.add_argument("--h200-bandwidth", type=float, default=H200.spec_bandwidth, help="bytes/s (spec)")
@@ -336,8 +342,9 @@ def _parse(argv: list[str] | None) -> tuple[argparse.Namespace, tuple[Gpu, ...],
     parser.add_argument("--graph-steps", type=int, default=Host.graph_steps)
     parser.add_argument("--kernel-floor-us", type=float, default=Host.kernel_floor * 1e6)
     args = parser.parse_args(argv)
-    if args.L < 3 or min(args.M, args.N, args.replicas, args.graph_steps) < 1 or not 1 <= args.gemm_pixels <= PIXELS:
-        parser.error(f"--L must be >= 3, --M, --N, --replicas, --graph-steps >= 1 and --gemm-pixels in 1..{PIXELS}")
+    if args.L < 3 or min(args.M, args.N, args.replicas, args.graph_steps, args.block_images) < 1 or not 1 <= args.gemm_pixels <= PIXELS:
+        parser.error(f"--L must be >= 3, --M, --N, --replicas, --graph-steps, --block-images >= 1 and "
+                     f"--gemm-pixels in 1..{PIXELS}")
     if args.replicas % max(DEVICES):
         parser.error(f"--replicas must be divisible by {max(DEVICES)} (split evenly over {DEVICES} GPUs)")
     compute = dict(attainable=args.attainable, fp32=args.fp32_tflops * 1e12, tf32=args.tf32_tflops * 1e12,
@@ -361,7 +368,8 @@ def main(argv: list[str] | None = None) -> dict:
     print(f"host: {host.launch * 1e6:.1f} us a launch; graphs of {host.graph_steps} steps at "
           f"{host.graph_replay * 1e6:.1f} us a replay; {host.kernel_floor * 1e6:.1f} us least per kernel")
     eager = {r: eager_kernels(eager_machine(r, **shape)) for r in {R // d for d in DEVICES}}
-    fused = {(r, p): fused_kernels(r, **shape, first_layer=p, scheme=args.scheme, gemm_pixels=args.gemm_pixels)
+    options = dict(scheme=args.scheme, gemm_pixels=args.gemm_pixels, block_images=args.block_images)
+    fused = {(r, p): fused_kernels(r, **shape, first_layer=p, **options)
              for r in {R // d for d in DEVICES} for p in FIRST_LAYER}
     for gpu in gpus:
         print(f"\nfused path (machine.backend=triton), {R} replicas on one {gpu.name} (model):")
@@ -378,8 +386,7 @@ def main(argv: list[str] | None = None) -> dict:
         f"{name} {n:.1f}" for name, n in zip(("dots", "forces", "update", "Box-Muller", "Philox", "other int"), lane))
         + f"; {sum(lane):.0f} in all")
     launched = host.time(sum(k.launches for k in fused[R, "split"]), False)
-    small = next((r for r in range(1, R + 1) if gpu_time(fused_kernels(r, **shape, scheme=args.scheme,
-                                                                       gemm_pixels=args.gemm_pixels), gpus[0], host)
+    small = next((r for r in range(1, R + 1) if gpu_time(fused_kernels(r, **shape, **options), gpus[0], host)
                   >= launched), R)
     print(f"  without graphs the host's launches bind the fused step below {small} replicas per {gpus[0].name}")
     counted = eager[R]

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import importlib.util
+
 import pytest
 import step_traffic as model
 import torch
@@ -12,7 +14,7 @@ def _by_key(kernels):
 
 
 def test_the_fused_kernels_move_the_bytes_of_their_tensors():
-    # R = 2 replicas, N = 16 (no padding), M = 128 (one block of images), L = 3: two hidden layers,
+    # R = 2 replicas, N = 16 (no padding), M = 128 (two blocks of 64 images), L = 3: two hidden layers,
     # one middle weight matrix. Elements: S 2*2*16*128 = 8192, one layer of fields 4096,
     # J_1 2*16*784 = 25088, J_mid 2*16*16 = 512 and J_out 2*2*16 = 64; labels 2*128; 1/E 2*3.
     kernels = _by_key(model.fused_kernels(2, N=16, M=128, L=3, first_layer="split"))
@@ -22,8 +24,8 @@ def test_the_fused_kernels_move_the_bytes_of_their_tensors():
     # each block's 16 x 16 dE/dJ tile of both upper layers.
     k4 = kernels["K4"]
     assert k4.read == 4 * (4096 + 2 * 8192 + 576 + 256 + 6)
-    assert k4.written == 4 * (2 * 8192 + 4096) + 4 * 2 * 2 * 256
-    assert kernels["K2"].read == 4 * (4096 + 8192 + 576 + 256) and kernels["K2"].written == 4 * 2 * 3
+    assert k4.written == 4 * (2 * 8192 + 4096) + 4 * 2 * 2 * 2 * 256
+    assert kernels["K2"].read == 4 * (4096 + 8192 + 576 + 256) and kernels["K2"].written == 4 * 2 * 3 * 2
     # the J update reads x, v, dE/dx and writes x, v of the 25664 weights, once each
     assert kernels["K7"].bytes == 5 * 4 * 25664
     # the split GEMMs read float32 J_1 (or d_1) and the images as bf16 (+/-1 exactly)
@@ -32,7 +34,7 @@ def test_the_fused_kernels_move_the_bytes_of_their_tensors():
 
 
 def test_the_fused_kernels_count_padded_dots_and_the_first_layers_products():
-    # N = 10 is padded to 16 rows, M = 200 images to two blocks of 128 columns.
+    # N = 10 is padded to 16 rows, M = 200 images to four blocks of 64 columns.
     kernels = {p: _by_key(model.fused_kernels(1, N=10, M=200, L=4, first_layer=p)) for p in model.FIRST_LAYER}
     lanes = 16 * 256
     k = kernels["split"]
@@ -42,8 +44,8 @@ def test_the_fused_kernels_count_padded_dots_and_the_first_layers_products():
     assert kernels["tf32"]["K5"].tensor_flops == 2 * 10 * 200 * 784
     assert k["K1"].tensor_flops == 3 * 2 * 10 * 200 * 784 and k["K1"].tensor == "bf16"
     assert model.fused_kernels(1, N=10, M=200, L=4, gemm_pixels=392)[0].tensor_flops == k["K1"].tensor_flops / 2
-    # the step's launches: K1, K2, three for E and 1/E, K4, K5, two for dE/dJ, K7, K8
-    assert sum(kernel.launches for kernel in k.values()) == 11
+    # the step's launches: K1, K2, four for E and 1/E, K4, K5, three for dE/dJ, K7, K8
+    assert sum(kernel.launches for kernel in k.values()) == 13
 
 
 def test_a_kernel_takes_its_slowest_limit():
@@ -63,8 +65,8 @@ def test_the_host_binds_a_small_step_until_it_is_graphed():
     host = model.Host(launch=5e-6, graph_replay=10e-6, graph_steps=100, kernel_floor=2e-6)
     kernels = model.fused_kernels(1, N=4, M=64, L=3)
     device = model.gpu_time(kernels, model.H100, host)
-    assert device < 11 * 5e-6
-    assert model.step_time(kernels, model.H100, host, graphed=False) == pytest.approx(11 * 5e-6)
+    assert device < 13 * 5e-6
+    assert model.step_time(kernels, model.H100, host, graphed=False) == pytest.approx(13 * 5e-6)
     assert model.step_time(kernels, model.H100, host, graphed=True) == pytest.approx(device)
 
 
@@ -95,7 +97,7 @@ def test_the_projection_splits_the_replicas_over_the_devices(capsys):
     # the eager path moves x, v and the force in and x, v out at the least, and launches more
     state = result["state_bytes"]
     assert sum(k.bytes for k in result["eager"]) > sum(k.bytes for k in result["fused"]) > 5 * state
-    assert result["launches"]["eager"] > result["launches"]["fused"] == 11
+    assert result["launches"]["eager"] > result["launches"]["fused"] == 13
     out = capsys.readouterr().out
     assert "Fig. 3 projection" in out and "target <= 3 h on 1 x H100 SXM" in out and "K4 layer_forces_step_" in out
 
@@ -111,3 +113,11 @@ def test_bad_flags_are_named_before_any_work(capsys):
         with pytest.raises(SystemExit):
             model.main(argv)
         assert named in capsys.readouterr().err
+
+
+@pytest.mark.skipif(importlib.util.find_spec("triton") is None, reason="triton is not installed")
+def test_the_modeled_tile_is_the_one_the_kernels_launch():
+    from tdlm_lightning.kernels import triton_forces
+
+    assert triton_forces.tile(10, torch.float32)[0] == model.BLOCK_IMAGES
+    assert triton_forces.padded_width(10) == model.padded_width(10) == 16
