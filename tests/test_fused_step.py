@@ -126,12 +126,11 @@ def test_the_optimizer_uses_the_compiled_step_where_it_can():
     make = lambda **kw: LangevinOptimizer([p], dt=0.1, temperature=1.0, friction=1.0, **kw)  # noqa: E731
     default = make()
     assert default.fused and default.noise_stream == "philox"
-    assert not make(fused=False).fused and make(fused=False).noise_stream == "torch"
-    assert not make(capturable=True).fused
+    assert not make(fused=False).fused and make(fused=False).noise_stream == "philox"  # the same stream
+    assert not make(capturable=True).fused and make(capturable=True).noise_stream == "torch"
     half = torch.nn.Parameter(torch.zeros(3, dtype=torch.float16))
-    assert not LangevinOptimizer([half], dt=0.1, temperature=1.0, friction=1.0).fused
-    with pytest.raises(ValueError, match="fused=True.*float16"):
-        LangevinOptimizer([half], dt=0.1, temperature=1.0, friction=1.0, fused=True)
+    with pytest.raises(ValueError, match="float32 or float64.*float16"):
+        LangevinOptimizer([half], dt=0.1, temperature=1.0, friction=1.0)
     with pytest.raises(AttributeError):
         default.fused = False  # read-only
     for bad in ("yes", 1):

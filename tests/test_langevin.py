@@ -247,19 +247,27 @@ def test_seed_determinism_and_exact_resume(dtype, noise, fused_step):
 
 
 @native
-def test_philox_is_the_default_of_the_fused_step_and_a_philox_state_needs_the_kernels(monkeypatch):
+def test_the_default_stream_is_philox_whatever_the_step_and_continues_where_no_kernel_runs(monkeypatch):
+    """The stream is physics, the step an implementation: fused, eager and foreach steps all take
+    philox where the kernels build; where none runs (no compiler) the default is torch's, and a
+    state on the philox stream continues there through torch operations, bit for bit."""
+    for flags in ({"fused_step": None}, {"fused_step": True}, {"fused_step": False}, {"foreach": True, "fused_step": None}):
+        opt, _ = _two_group_setup(torch.float64, **flags)
+        assert opt.noise_stream == "philox" and opt.fused == (flags["fused_step"] is not False and "foreach" not in flags)
     opt, params = _two_group_setup(torch.float64, fused_step=None)
-    assert opt.fused and opt.noise_stream == "philox"
-    assert "noise_stream" in opt.state_dict()
     _steps(opt, params, 3)
-    state = copy.deepcopy(opt.state_dict())
+    state, saved = copy.deepcopy(opt.state_dict()), [p.detach().clone() for p in params]
+    _steps(opt, params, 4)
     monkeypatch.setattr(fused, "problem", lambda device: "no compiler here")  # as where the kernels do not build
-    fresh, _ = _two_group_setup(torch.float64, fused_step=None)
+    fresh, q = _two_group_setup(torch.float64, fused_step=None)
     assert not fresh.fused and fresh.noise_stream == "torch"
-    with pytest.raises(ValueError, match="'philox' noise stream.*no compiler here"):
-        fresh.load_state_dict(state)
-    with pytest.raises(ValueError, match="'philox' noise stream"):
-        _two_group_setup(torch.float64, noise="philox")
+    with torch.no_grad():
+        for p, s in zip(q, saved):
+            p.copy_(s)
+    fresh.load_state_dict(state)
+    assert fresh.noise_stream == "philox"
+    _steps(fresh, q, 4)
+    assert all(torch.equal(u, w) for u, w in zip(params, q))
     with pytest.raises(ValueError, match="fused=True.*no compiler here"):
         _two_group_setup(torch.float64, fused_step=True)
 

@@ -23,6 +23,7 @@ from torch import Tensor
 from tdlm_lightning.md import fused as fused_op
 from tdlm_lightning.md.hyper import Hyper, parse
 from tdlm_lightning.md.philox import PhiloxNoise
+from tdlm_lightning.md.philox_torch import philox_fill
 from tdlm_lightning.md.walls import Scratch, fold_
 
 __all__ = ["langevin"]
@@ -90,11 +91,13 @@ def step(hyper: Hyper, params: Sequence[Tensor], grads: Sequence[Tensor], veloci
 
 
 def _philox_values(noise: PhiloxNoise, velocities: Sequence[Tensor], std: float) -> list[Tensor]:
-    """The philox stream's values for each tensor, times std, in fresh buffers (the compiled fill)."""
+    """The philox stream's values for each tensor, times std, in fresh buffers (the compiled fill where
+    it runs, else the same values from torch operations: `md.philox_torch`)."""
     if len(noise.firsts) != len(velocities):
         raise ValueError(f"noise has {len(noise.firsts)} starts for {len(velocities)} params")
-    return [fused_op.philox_normal_(torch.empty_like(v, memory_format=torch.contiguous_format), first, noise.counter,
-                                    noise.key, std) for v, first in zip(velocities, noise.firsts)]
+    fill = philox_fill(velocities[0].device) if velocities else None
+    return [fill(torch.empty_like(v, memory_format=torch.contiguous_format), first, noise.counter, noise.key, std,
+                 stream=noise.words) for v, first in zip(velocities, noise.firsts)]
 
 
 def _walls(hyper: Hyper, xs: list[Tensor], vs: list[Tensor], sync: bool, scratch: Scratch) -> None:
@@ -173,7 +176,7 @@ def _fused_langevin(hyper: Hyper, xs: Sequence[Tensor], grads: Sequence[Tensor],
         xc, vc = x.contiguous(), v.contiguous()
         fused_op.langevin_step_(xc, vc, g.contiguous(), scheme=hyper.scheme, kick=hyper.kick, drift=hyper.drift,
                                 damping=hyper.damping, noise=buffer, philox=philox, noise_std=hyper.noise_std,
-                                bounds=hyper.bounds)
+                                bounds=hyper.bounds, stream=noise.words if isinstance(noise, PhiloxNoise) else None)
         if xc is not x:
             x.copy_(xc)
         if vc is not v:
