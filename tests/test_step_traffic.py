@@ -121,3 +121,18 @@ def test_the_modeled_tile_is_the_one_the_kernels_launch():
 
     assert triton_forces.tile(10, torch.float32)[0] == model.BLOCK_IMAGES
     assert triton_forces.padded_width(10) == model.padded_width(10) == 16
+
+
+def test_the_compiled_count_takes_the_main_path_and_divides_by_the_lanes():
+    import kernel_instructions
+
+    sass = "\n".join(["        /*0000*/                   LDC R1, c[0x0][0x28] ;",
+                      "        /*0010*/                   FFMA R2, R3, R4, R5 ;",
+                      "        /*0020*/              @!P0 FFMA R2, R3, R4, R2 ;",
+                      "        /*0030*/                   EXIT ;",
+                      "        /*0040*/                   FADD R6, R6, R7 ;",  # a slow path after the last EXIT
+                      "        /*0050*/                   RET.REL.NODEC R20 0x0 ;"])
+    assert kernel_instructions.main_path(sass) == {"LDC": 1, "FFMA": 2, "EXIT": 1}
+    # a [16, 64] tile over 4 warps: 8 lanes a thread; 16 groups of 64 stream values: 8 too
+    assert kernel_instructions.lanes_per_thread({"NP": 16, "BM": 64}, {"num_warps": 4}) == 8
+    assert kernel_instructions.lanes_per_thread({"GROUPS": 16}, {}) == 8
