@@ -5,10 +5,13 @@
 // th = tanh(h), r = y - th and E = ||r||:
 //     dE/dS_l = g = r / E,   d = g (th^2 - 1),   dE/dJ_l = d x^T,   dE/dS_{l-1} += J^T d,
 // with g = 0 where E = 0 (a satisfied layer exerts no force). The spins are neuron-major, so
-// every loop runs along the images, V at a time, and vectorises for any width N. Within a
+// every loop runs along the images and vectorises for any width N. A layer is two sweeps over
+// its images (E must be known before g), each in chunks of images whose rows of x, y, th and
+// r stay in L1 while the chunk's products, tanh, residual and sums run over it. Within a
 // replica the layers go in order 1..L, so layer l's down-term J^T d adds onto the g_{l-1}
 // already in dE/dS_{l-1}. Every sum is taken in a fixed order (lanes of V images, then the
-// lanes in order), so a result depends neither on the thread count nor on the CPU.
+// lanes in order; chunk after chunk), so a result depends neither on the thread count nor on
+// the CPU.
 #include <ATen/Dispatch.h>
 #include <ATen/Parallel.h>
 #include <ATen/core/Tensor.h>
@@ -21,37 +24,40 @@
 namespace tdlm {
 namespace {
 
-constexpr int64_t V = 8;       // images per register block, and partial sums per reduction
-constexpr int64_t B = 10;      // neurons per register block (the paper's width fills one)
+template <typename T>
+constexpr int64_t V = 32 / sizeof(T);  // images per vector of 256 bits, and partial sums per reduction
+// The products' register blocks: B rows by BW images (ten vectors of sums; each weight loaded
+// and broadcast once per two vectors of images, which halves the broadcasts of a block one
+// vector wide).
+constexpr int64_t B = 5;
+template <typename T>
+constexpr int64_t BW = 2 * V<T>;
+constexpr int64_t CHUNK_VALUES = 2048;  // values per chunk of one of a layer's arrays: its four arrays fill L1
 
-// acc[t] += a[j + t] * b[j + t] over j = 0, V, ... < n (a fixed order for every n).
-template <typename T, typename Acc>
-inline void lane_dot(const T* a, const T* b, int64_t n, Acc* acc) {
-  int64_t j = 0;
-  for (; j + V <= n; j += V) {
-#pragma omp simd
-    for (int64_t t = 0; t < V; t++) acc[t] += static_cast<Acc>(a[j + t]) * static_cast<Acc>(b[j + t]);
-  }
-  for (int64_t t = 0; j + t < n; t++) acc[t] += static_cast<Acc>(a[j + t]) * static_cast<Acc>(b[j + t]);
+// Images per chunk for arrays of `rows` rows: a multiple of V, at least V.
+template <typename T>
+inline int64_t chunk_images(int64_t rows) {
+  return std::max<int64_t>(V<T>, CHUNK_VALUES / std::max<int64_t>(rows, 1) / V<T> * V<T>);
 }
 
-template <typename Acc>
+template <typename T, typename Acc>
 inline Acc lanes_total(const Acc* acc) {
   Acc total = 0;
-  for (int64_t t = 0; t < V; t++) total += acc[t];
+  for (int64_t t = 0; t < V<T>; t++) total += acc[t];
   return total;
 }
 
-// acc[i][t] = sum_k A[(i0 + i) * a_row + k * a_col] src[k * M + mu + t], k in order, for the
-// nb <= B rows from i0 and the n <= V images from mu: J x (a_row = n_in, a_col = 1) and J^T d
-// (a_row = 1, a_col = n_in). A full block (Full: nb = B and n = V) has constant loop bounds, so
-// its B x V sums stay in vector registers.
-template <typename T, bool Full>
+// dst[i, mu + t] (+)= sum_k A[(i0 + i) * a_row + k * a_col] src[k * M + mu + t], k in order, for
+// the nb <= B rows from i0 and the n <= BW images from mu (dst's rows M apart from row i0): J x
+// (a_row = n_in, a_col = 1) and J^T d (a_row = 1, a_col = n_in). A full block (Full: nb = B and
+// n = BW) has constant loop bounds, so its sums stay in vector registers until they are stored.
+template <typename T, bool Add, bool Full>
 inline void block_products(const T* A, int64_t a_row, int64_t a_col, const T* src, int64_t M, int64_t n_k,
-                           int64_t i0, int64_t nb, int64_t mu, int64_t n, T (&acc)[B][V]) {
-  const int64_t rows = Full ? B : nb, len = Full ? V : n;
+                           int64_t i0, int64_t nb, int64_t mu, int64_t n, T* __restrict dst) {
+  const int64_t rows = Full ? B : nb, len = Full ? BW<T> : n;
+  T acc[B][BW<T>];
   for (int64_t i = 0; i < B; i++)
-    for (int64_t t = 0; t < V; t++) acc[i][t] = T(0);
+    for (int64_t t = 0; t < BW<T>; t++) acc[i][t] = T(0);
   for (int64_t k = 0; k < n_k; k++) {
     const T* s = src + k * M + mu;
     for (int64_t i = 0; i < rows; i++) {
@@ -60,49 +66,71 @@ inline void block_products(const T* A, int64_t a_row, int64_t a_col, const T* sr
       for (int64_t t = 0; t < len; t++) acc[i][t] = std::fma(w, s[t], acc[i][t]);
     }
   }
+  for (int64_t i = 0; i < rows; i++) {
+#pragma omp simd
+    for (int64_t t = 0; t < len; t++) dst[i * M + mu + t] = Add ? dst[i * M + mu + t] + acc[i][t] : acc[i][t];
+  }
 }
 
-// dst[i, mu] (+)= sum_k A[i * a_row + k * a_col] src[k, mu] for the n_rows rows of dst, all M
-// images, block by block: J x into the fields (Add = false), J^T d onto dE/dS (Add = true).
+// dst[i, mu] (+)= sum_k A[i * a_row + k * a_col] src[k, mu] for the n_rows rows of dst and the
+// images mu0 <= mu < mu0 + count, block by block: J x into the fields (Add = false), J^T d onto
+// dE/dS (Add = true).
 template <typename T, bool Add>
 void products(const T* A, int64_t a_row, int64_t a_col, const T* src, int64_t M, int64_t n_k, int64_t n_rows,
-              T* __restrict dst) {
-  T block[B][V];
-  for (int64_t mu = 0; mu < M; mu += V) {
-    const int64_t n = std::min(V, M - mu);
+              T* __restrict dst, int64_t mu0, int64_t count) {
+  constexpr int64_t W = BW<T>;
+  for (int64_t mu = mu0; mu < mu0 + count; mu += W) {
+    const int64_t n = std::min(W, mu0 + count - mu);
     for (int64_t i0 = 0; i0 < n_rows; i0 += B) {
       const int64_t nb = std::min(B, n_rows - i0);
-      if (nb == B && n == V) {
-        block_products<T, true>(A, a_row, a_col, src, M, n_k, i0, nb, mu, n, block);
+      if (nb == B && n == W) {
+        block_products<T, Add, true>(A, a_row, a_col, src, M, n_k, i0, nb, mu, n, dst + i0 * M);
       } else {
-        block_products<T, false>(A, a_row, a_col, src, M, n_k, i0, nb, mu, n, block);
+        block_products<T, Add, false>(A, a_row, a_col, src, M, n_k, i0, nb, mu, n, dst + i0 * M);
       }
-      for (int64_t i = 0; i < nb; i++)
-        for (int64_t t = 0; t < n; t++) {
-          T& out = dst[(i0 + i) * M + mu + t];
-          out = Add ? out + block[i][t] : block[i][t];
-        }
     }
   }
 }
 
-// Pass 1: th = tanh(J x) (or of the fields already in th) and r = y - th; returns E = ||r||.
-// The fields go block by block into th, then tanh and r run as one flat loop (inside a
-// block's short rows the compiler does not vectorise the tanh).
+// sq[t] += r[j + t]^2 in double over j = 0, V, ... < n (a fixed order for every n).
+template <typename T>
+inline void add_squares(const T* r, int64_t n, double* sq) {
+  constexpr int64_t W = V<T>;
+  double acc[W];  // in registers for the loop (sq itself would be stored and loaded in every block)
+  for (int64_t t = 0; t < W; t++) acc[t] = sq[t];
+  int64_t j = 0;
+  for (; j + W <= n; j += W) {
+#pragma omp simd
+    for (int64_t t = 0; t < W; t++) acc[t] = std::fma(double(r[j + t]), double(r[j + t]), acc[t]);
+  }
+  for (int64_t t = 0; j + t < n; t++) acc[t] = std::fma(double(r[j + t]), double(r[j + t]), acc[t]);
+  for (int64_t t = 0; t < W; t++) sq[t] = acc[t];
+}
+
+// Sweep 1: th = tanh(J x) (or of the fields already in th) and r = y - th; returns E = ||r||.
 template <typename T, bool FromFields>
 double forward_layer(const T* J, const T* x, const T* __restrict y, T* __restrict th, T* __restrict res, int64_t M,
                      int64_t n_in, int64_t n_out) {
-  if (!FromFields) products<T, false>(J, n_in, 1, x, M, n_in, n_out, th);
   const T cap = tanh_cap<T>();
+  const int64_t chunk = chunk_images<T>(std::max(n_in, n_out));
+  double sq[V<T>] = {0};
+  for (int64_t mu = 0; mu < M; mu += chunk) {
+    const int64_t n = std::min(chunk, M - mu);
+    if (!FromFields) products<T, false>(J, n_in, 1, x, M, n_in, n_out, th, mu, n);
+    for (int64_t o = 0; o < n_out; o++) {
+      T* h = th + o * M + mu;
+      const T* target = y + o * M + mu;
+      T* r = res + o * M + mu;
 #pragma omp simd
-  for (int64_t i = 0; i < n_out * M; i++) {
-    const T value = tanh_ieee(th[i], cap);
-    th[i] = value;
-    res[i] = y[i] - value;
+      for (int64_t j = 0; j < n; j++) {
+        const T value = tanh_ieee(h[j], cap);
+        h[j] = value;
+        r[j] = target[j] - value;
+      }
+      add_squares(r, n, sq);
+    }
   }
-  double sq[V] = {0};
-  lane_dot<T, double>(res, res, n_out * M, sq);
-  return std::sqrt(lanes_total(sq));
+  return std::sqrt(lanes_total<T>(sq));
 }
 
 // 1/E, and 0 where E = 0 or 1/E overflows (no NaN from a satisfied layer).
@@ -112,26 +140,70 @@ inline T inverse_norm(double E) {
   return std::isfinite(inv) ? inv : T(0);
 }
 
-// Pass 2: g = r / E in res, d = g (th^2 - 1) in th; with x, grad_J = d x^T and grad_x += J^T d.
+// grad_J[a, b] (+)= sum_mu d[a, mu] x[b, mu] over the n images of a chunk for the OT x KT
+// outputs from (o0, k0): OT KT partial sums of V lanes, in vector registers. The chunk's sum
+// is added onto what the chunks before it left (First: the first chunk, which sets it).
+template <typename T, int OT, int KT>
+void weight_tile(const T* d, const T* x, int64_t M, int64_t n, T* grad_J, int64_t n_in, bool first) {
+  constexpr int64_t W = V<T>;
+  T acc[OT][KT][W] = {};
+  int64_t j = 0;
+  for (; j + W <= n; j += W)
+    for (int a = 0; a < OT; a++)
+      for (int b = 0; b < KT; b++) {
+#pragma omp simd
+        for (int64_t t = 0; t < W; t++) acc[a][b][t] = std::fma(d[a * M + j + t], x[b * M + j + t], acc[a][b][t]);
+      }
+  for (int a = 0; a < OT; a++)
+    for (int b = 0; b < KT; b++) {
+      for (int64_t t = 0; j + t < n; t++) acc[a][b][t] = std::fma(d[a * M + j + t], x[b * M + j + t], acc[a][b][t]);
+      T& out = grad_J[a * n_in + b];
+      const T total = lanes_total<T>(acc[a][b]);
+      out = first ? total : out + total;
+    }
+}
+
+// dE/dJ (+)= d x^T over one chunk, in tiles of up to 2 rows of d by 4 rows of x.
+template <typename T>
+void weight_gradient(const T* d, const T* x, int64_t M, int64_t n, int64_t n_out, int64_t n_in, T* grad_J,
+                     bool first) {
+  using Tile = void (*)(const T*, const T*, int64_t, int64_t, T*, int64_t, bool);
+  static constexpr Tile tiles[2][4] = {
+      {weight_tile<T, 1, 1>, weight_tile<T, 1, 2>, weight_tile<T, 1, 3>, weight_tile<T, 1, 4>},
+      {weight_tile<T, 2, 1>, weight_tile<T, 2, 2>, weight_tile<T, 2, 3>, weight_tile<T, 2, 4>}};
+  for (int64_t o = 0; o < n_out; o += 2) {
+    const int64_t ot = std::min<int64_t>(2, n_out - o);
+    for (int64_t k = 0; k < n_in; k += 4) {
+      const int64_t kt = std::min<int64_t>(4, n_in - k);
+      tiles[ot - 1][kt - 1](d + o * M, x + k * M, M, n, grad_J + o * n_in + k, n_in, first);
+    }
+  }
+}
+
+// Sweep 2: g = r / E in res, d = g (th^2 - 1) in th; with x, grad_J = d x^T and grad_x += J^T d,
+// chunk by chunk while the chunk's d is in L1.
 template <typename T>
 void backward_layer(const T* J, const T* x, T* th, T* res, T* grad_J, T* grad_x, int64_t M, int64_t n_in,
                     int64_t n_out, double E) {
   const T inv = inverse_norm<T>(E);
-  for (int64_t i = 0; i < n_out * M; i++) {
-    const T g = res[i] * inv;
-    const T t = th[i];
-    res[i] = g;
-    th[i] = g * (t * t - T(1));
-  }
-  if (x == nullptr) return;
-  for (int64_t o = 0; o < n_out; o++) {
-    for (int64_t k = 0; k < n_in; k++) {
-      T acc[V] = {0};
-      lane_dot<T, T>(th + o * M, x + k * M, M, acc);
-      grad_J[o * n_in + k] = lanes_total(acc);
+  const int64_t chunk = chunk_images<T>(std::max(n_in, n_out));
+  for (int64_t mu = 0; mu < M; mu += chunk) {
+    const int64_t n = std::min(chunk, M - mu);
+    for (int64_t o = 0; o < n_out; o++) {
+      T* r = res + o * M + mu;
+      T* h = th + o * M + mu;
+#pragma omp simd
+      for (int64_t j = 0; j < n; j++) {
+        const T g = r[j] * inv;
+        const T t = h[j];
+        r[j] = g;
+        h[j] = g * (t * t - T(1));
+      }
     }
+    if (x == nullptr) continue;
+    weight_gradient<T>(th + mu, x + mu, M, n, n_out, n_in, grad_J, mu == 0);
+    products<T, true>(J, 1, n_in, th, M, n_out, n_in, grad_x, mu, n);
   }
-  products<T, true>(J, 1, n_in, th, M, n_out, n_in, grad_x);
 }
 
 template <typename T>

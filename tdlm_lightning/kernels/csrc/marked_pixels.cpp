@@ -14,26 +14,83 @@
 #include <ATen/core/Tensor.h>
 #include <torch/library.h>
 
-#include <vector>
+#include <cstring>
 
 namespace tdlm {
 namespace {
 
+// A vector of 256 bits in GNU C's vector extension (GCC and Clang, any instruction set): the
+// column sums below in registers. Written as a loop over columns, the compiler vectorises the
+// loop over the members instead, with gathers, and keeps the sums in memory.
+template <typename T>
+struct Vector;
+template <>
+struct Vector<float> {
+  typedef float type __attribute__((vector_size(32)));
+};
+template <>
+struct Vector<double> {
+  typedef double type __attribute__((vector_size(32)));
+};
+template <typename T>
+using Vec = typename Vector<T>::type;  // (GCC drops the attribute on an alias of a dependent type)
+
+template <typename T>
+constexpr int L = int(sizeof(Vec<T>) / sizeof(T));
+static_assert(L<float> == 8 && L<double> == 4);
+
+// acc = sum_{p in members} src[p, c0 .. c0 + K L) in K vectors, then out[c0 + c, row] =
+// offset[c0 + c] a + scale acc[c].
+template <typename T, int K>
+inline void column_sums(const int32_t* members, int64_t count, const T* src, int64_t C, int64_t c0, const T* offset,
+                        T a, T scale, T* out, int64_t n_rows, int64_t row) {
+  Vec<T> acc[K];
+  for (int k = 0; k < K; k++) acc[k] = Vec<T>{};
+  for (int64_t p = 0; p < count; p++) {
+    const T* line = src + static_cast<int64_t>(members[p]) * C + c0;
+    for (int k = 0; k < K; k++) {
+      Vec<T> v;
+      std::memcpy(&v, line + k * L<T>, sizeof v);
+      acc[k] += v;
+    }
+  }
+  T sums[K * L<T>];
+  std::memcpy(sums, acc, sizeof sums);
+  for (int c = 0; c < K * L<T>; c++) out[(c0 + c) * n_rows + row] = offset[c0 + c] * a + scale * sums[c];
+}
+
+// The columns from c0 one at a time (the last few, fewer than a vector).
+template <typename T>
+inline void single_columns(const int32_t* members, int64_t count, const T* src, int64_t C, int64_t c0,
+                           const T* offset, T a, T scale, T* out, int64_t n_rows, int64_t row) {
+  for (int64_t col = c0; col < C; col++) {
+    T acc = 0;
+    for (int64_t p = 0; p < count; p++) acc += src[static_cast<int64_t>(members[p]) * C + col];
+    out[col * n_rows + row] = offset[col] * a + scale * acc;
+  }
+}
+
 // out[c, row] = offset[c] * (coef ? coef[row] : 1) + scale * sum_{p in list(row)} src[p, c]
-// for rows of a CSR list (offsets [n_rows + 1], members int32); out is [C, n_rows].
+// for rows of a CSR list (offsets [n_rows + 1], members int32); out is [C, n_rows]. The columns
+// go in tiles of up to eight vectors, then one by one.
 template <typename T>
 void list_sums(const int64_t* offsets, const int32_t* members, const T* src, int64_t C, const T* offset,
                const T* coef, T scale, T* out, int64_t n_rows) {
+  using Tile = void (*)(const int32_t*, int64_t, const T*, int64_t, int64_t, const T*, T, T, T*, int64_t, int64_t);
+  static constexpr Tile tiles[8] = {column_sums<T, 1>, column_sums<T, 2>, column_sums<T, 3>, column_sums<T, 4>,
+                                    column_sums<T, 5>, column_sums<T, 6>, column_sums<T, 7>, column_sums<T, 8>};
   at::parallel_for(0, n_rows, 64, [&](int64_t begin, int64_t end) {
-    std::vector<T> acc(C);
     for (int64_t row = begin; row < end; row++) {
-      for (int64_t c = 0; c < C; c++) acc[c] = T(0);
-      for (int64_t p = offsets[row]; p < offsets[row + 1]; p++) {
-        const T* line = src + static_cast<int64_t>(members[p]) * C;
-        for (int64_t c = 0; c < C; c++) acc[c] += line[c];
-      }
+      const int32_t* list = members + offsets[row];
+      const int64_t count = offsets[row + 1] - offsets[row];
       const T a = coef ? coef[row] : T(1);
-      for (int64_t c = 0; c < C; c++) out[c * n_rows + row] = offset[c] * a + scale * acc[c];
+      int64_t c0 = 0;
+      for (; c0 + 8 * L<T> <= C; c0 += 8 * L<T>) tiles[7](list, count, src, C, c0, offset, a, scale, out, n_rows, row);
+      if (const int64_t k = (C - c0) / L<T>; k > 0) {
+        tiles[k - 1](list, count, src, C, c0, offset, a, scale, out, n_rows, row);
+        c0 += k * L<T>;
+      }
+      single_columns<T>(list, count, src, C, c0, offset, a, scale, out, n_rows, row);
     }
   });
 }
