@@ -119,12 +119,16 @@ else None; print('' if c is None else c[0] * 10 + c[1])" 2> /dev/null)
 }
 
 correctness() {
-  # On a GPU the tests run the compiled kernels; their reruns in the interpreter are left out.
+  local pytest=("$PYTHON" -m pytest -v --tb=short -p no:cacheprovider -rs -o addopts=)
   # One line per test (-v), so that a section cut short still shows what passed.
-  # A dry run takes the reference file and the graph tests (the step tests run in the suite).
-  local files=(tests/test_gpu_reference.py tests/test_triton_step.py tests/test_cuda_graph.py)
-  [ "${TRITON_INTERPRET:-0}" = 1 ] && files=(tests/test_gpu_reference.py tests/test_cuda_graph.py)
-  exec "$PYTHON" -m pytest -v --tb=short -p no:cacheprovider -rs -o addopts= -k "not interpreter" "${files[@]}"
+  if [ "${TRITON_INTERPRET:-0}" = 1 ]; then
+    # A dry run: the reference file through its own rerun in the interpreter, the graph tests as on
+    # a CPU (the step tests run in the suite).
+    exec env -u TRITON_INTERPRET "${pytest[@]}" tests/test_gpu_reference.py tests/test_cuda_graph.py
+  fi
+  # On a GPU the tests run the compiled kernels; their reruns in the interpreter are left out.
+  exec "${pytest[@]}" -k "not interpreter" tests/test_gpu_reference.py tests/test_triton_step.py \
+    tests/test_triton_first_layer.py tests/test_cuda_graph.py
 }
 
 export PYTHON OUT
@@ -132,22 +136,23 @@ export -f versions compile_report correctness
 {
   echo "GPU check: $(date -u +%FT%TZ), at most $TOTAL s$([ "$DRY" = 1 ] && echo ', CPU dry run')"
   install_wheels
-  section "versions" 20 versions
+  section "versions" 30 versions
   section "compile report (registers, spills, shared memory, compile time)" 90 compile_report
-  section "correctness (reference file, step, noise, forces, kT and walls, CUDA graphs)" 130 correctness
+  section "correctness (reference file, step, noise, first layer, forces, kT and walls, CUDA graphs)" 125 \
+    correctness
   if [ "$DRY" = 1 ]; then
     section "kernel timings" 60 "$PYTHON" benchmarks/kernel_timings.py "${DRY_FLAG[@]}" --replicas 2 --steps 1 \
       --out "$OUT/kernel_timings.json"
     section "steps/s, eager and graphed, both backends" 120 "$PYTHON" benchmarks/gpu_scaling.py "${DRY_FLAG[@]}" \
       --steps 2 --cuda-graph --out "$OUT/gpu_scaling.json"
-    section "train.py path" 55 "$PYTHON" benchmarks/gpu_scaling.py "${DRY_FLAG[@]}" --train-path --replicas 2 \
+    section "train.py path" 45 "$PYTHON" benchmarks/gpu_scaling.py "${DRY_FLAG[@]}" --train-path --replicas 2 \
       --steps 2 --backends torch --out "$OUT/train_path.json"
   else
     section "kernel timings at 160 replicas (4 vs 8 warps)" 60 "$PYTHON" benchmarks/kernel_timings.py \
       --replicas 160 --steps 50 --out "$OUT/kernel_timings.json"
     section "steps/s at 16, 40, 80, 160, 600 replicas, eager and graphed, both backends" 120 \
       "$PYTHON" benchmarks/gpu_scaling.py --steps 300 --cuda-graph --out "$OUT/gpu_scaling.json"
-    section "train.py path at 160 replicas" 55 "$PYTHON" benchmarks/gpu_scaling.py --train-path --replicas 160 \
+    section "train.py path at 160 replicas" 45 "$PYTHON" benchmarks/gpu_scaling.py --train-path --replicas 160 \
       --steps 300 --cuda-graph --backends triton --out "$OUT/train_path.json"
   fi
   echo "GPU check done in $SECONDS s; sections:"

@@ -98,8 +98,8 @@ def train_path_row(backend: str, replicas: int, args: argparse.Namespace, gpu: s
     """One row of the train.py path (build_run/execute), with CUDA graphs where --cuda-graph."""
     graph_steps = args.graph_steps if args.cuda_graph else 0
     shape = args.shape
-    bench_args = bench.parse_args(f"--M {shape['M']} --N {shape['N']} --L {shape['L']} --replicas {replicas} "
-                                  f"--device {args.device} --backend {backend} --cuda-graph-steps {graph_steps}".split())
+    bench_args = bench.parse_args(f"--M {shape['M']} --N {shape['N']} --L {shape['L']} --replicas {replicas} --device "
+                                  f"{args.device} --backend {backend} --cuda-graph-steps {graph_steps}".split())
     machine = bench.make_machine(bench_args)
     kernels = model_kernels(machine, backend, shape, replicas)
     del machine
@@ -117,8 +117,9 @@ def describe(row: dict) -> str:
     parts = [f"{row['backend']} R={row['replicas']}"]
     for key in ("eager", "graphed", "train"):
         if f"{key}_steps_per_s" in row:
-            parts.append(f"{key} {row[f'{key}_steps_per_s']:9.1f} steps/s (model {row[f'{key}_model_steps_per_s']:9.1f},"
-                         f" time {row[f'{key}_time_vs_model']:.2f}x the model's; {row.get(f'{key}_path', row.get('path'))})")
+            rate, model, ratio = (row[f"{key}_{n}"] for n in ("steps_per_s", "model_steps_per_s", "time_vs_model"))
+            parts.append(f"{key} {rate:9.1f} steps/s (model {model:9.1f}, time {ratio:.2f}x the model's; "
+                         f"{row.get(f'{key}_path', row.get('path'))})")
     return " | ".join(parts)
 
 

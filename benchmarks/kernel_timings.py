@@ -143,8 +143,8 @@ def main(argv: list[str] | None = None) -> dict:
             for row in rows:
                 ratio = "-" if row["time_vs_model"] is None else f"{row['time_vs_model']:.2f}x"
                 print(f"  {row['kernels']:9s} {row['us']:9.1f} us/step (model {row['model_us']:7.1f}, time {ratio}) "
-                      f"{row['gb_per_s'] or 0:8.1f} GB/s {row['tflop_per_s'] or 0:7.2f} TFLOP/s  {', '.join(row['names'][:3])}",
-                      flush=True)
+                      f"{row['gb_per_s'] or 0:8.1f} GB/s {row['tflop_per_s'] or 0:7.2f} TFLOP/s  "
+                      + ", ".join(row["names"][:3]), flush=True)
         if args.out is not None:
             args.out.write_text(json.dumps(result, indent=1))
     return result

@@ -5,10 +5,10 @@
 Two GPU paths:
 
 * the eager path (``machine.backend=torch``: `TorchForces` and `LangevinOptimizer(capturable=True)`,
-  foreach update and branch-free fold), run once on CPU under a dispatch mode that records, for
-  every aten op, the bytes of its tensor arguments and results and the FLOPs of the matrix
-  products (2 m n k; an elementwise op counts one operation per output element); the walls fold
-  in the GPU's passes (`walls.DEVICE_CHUNK`), so the kernel count is the GPU's;
+  foreach update and branch-free fold), run once on CPU under the dispatch mode of `aten_traffic`,
+  which records every aten op's bytes read and written and the FLOPs of the matrix products
+  (2 m n k; an elementwise op counts one operation per output element), with the walls folded in
+  the GPU's passes, so the kernel count is the GPU's;
 * the fused path (``machine.backend=triton``), counted from the shapes, per MD step:
   K1 the first-layer fields J_1 S_0^T (a GEMM), K2 ``layer_norms_`` (pass 1), K3 E and 1/E
   (four tiny ops), K4 ``layer_forces_step_`` (pass 2 with the Langevin update of S and its
@@ -39,14 +39,9 @@ import argparse
 import math
 from collections import Counter
 from dataclasses import dataclass, replace
-from unittest import mock
 
-import torch
-from torch.utils._python_dispatch import TorchDispatchMode
-from torch.utils._pytree import tree_leaves
-
+import aten_traffic
 import bench
-from tdlm_lightning.md import walls
 
 PAPER_STEPS = 50_000_000
 FIG3 = dict(M=2000, N=10, L=10, replicas=160)
@@ -222,73 +217,10 @@ def fused_kernels(replicas: int, N: int, M: int, L: int, first_layer: str = "spl
     ]
 
 
-def _tensors(value: object) -> list[torch.Tensor]:
-    return [t for t in tree_leaves(value) if isinstance(t, torch.Tensor)]
-
-
-PRODUCTS = {"mm": 0, "bmm": 0, "addmm": 1, "baddbmm": 1, "addbmm": 1}
-"""Matrix products by name, and the position of their first matrix (its last dim is k)."""
-NO_KERNEL = ("empty", "new_empty", "_record_function")
-"""Name prefixes of ops that move no data: allocations, profiler marks."""
-WRITE_ONLY = {"copy_", "fill_", "zero_", "normal_", "uniform_"}
-"""In-place ops that write their first argument without reading it."""
-
-
-def _nbytes(tensors: dict[int, torch.Tensor]) -> int:
-    return sum(t.numel() * t.element_size() for t in tensors.values())
-
-
-class TrafficCounter(TorchDispatchMode):
-    """One `Kernel` per aten op that is not a view or an allocation: every tensor argument read
-    once, every one it mutates written (``out=`` ones and `WRITE_ONLY` ones only written), every
-    fresh result written; a matrix product's FMAs, one operation per written element otherwise."""
-
-    def __init__(self) -> None:
-        super().__init__()
-        self.kernels: list[Kernel] = []
-
-    def __torch_dispatch__(self, func, types, args=(), kwargs=None):
-        kwargs = kwargs or {}
-        out = func(*args, **kwargs)
-        name = func.overloadpacket.__name__
-        returns = func._schema.returns
-        if name.startswith(NO_KERNEL) or any(r.alias_info is not None and not r.alias_info.is_write for r in returns):
-            return out
-        values = dict(zip((a.name for a in func._schema.arguments), args)) | kwargs
-        read, written = {}, {}
-        for argument in func._schema.arguments:
-            tensors = {id(t): t for t in _tensors(values.get(argument.name))}
-            mutated = argument.alias_info is not None and argument.alias_info.is_write
-            if mutated:
-                written |= tensors
-            if not mutated or not (argument.kwarg_only or name in WRITE_ONLY):
-                read |= tensors
-        results = out if isinstance(out, (tuple, list)) else (out,)
-        for r, value in zip(returns, results):
-            if r.alias_info is None:
-                written |= {id(t): t for t in _tensors(value)}
-        elements = sum(t.numel() for t in written.values())
-        work = {"fma": elements * args[PRODUCTS[name]].shape[-1]} if name in PRODUCTS else {"fp32_ops": elements}
-        self.kernels.append(Kernel("eager", name, _nbytes(read), _nbytes(written), **work))
-        return out
-
-
 def eager_kernels(machine: bench.ThermalMachine) -> list[Kernel]:
-    """The counted kernels of one MD step of the eager GPU path, with the GPU's fold passes."""
-    optimizer = machine.make_optimizer(capturable=True)
-    machine.integrate(2, optimizer)
-    machine.invalidate_forces()
-    counter = TrafficCounter()
-    with mock.patch.object(walls, "CPU_CHUNK", walls.DEVICE_CHUNK), counter:
-        machine.forces()
-        optimizer.step()
-    return counter.kernels
-
-
-def eager_machine(replicas: int, N: int, M: int, L: int) -> bench.ThermalMachine:
-    """A CPU machine of the torch backend at a shape, on the benchmark's MNIST images."""
-    return bench.make_machine(bench.parse_args(f"--M {M} --N {N} --L {L} --replicas {replicas} --device cpu "
-                                               "--backend torch".split()))
+    """The eager GPU path's kernels of one MD step, as `aten_traffic` counts them."""
+    return [Kernel("eager", op.name, op.read, op.written, fma=op.fma, fp32_ops=op.ops)
+            for op in aten_traffic.step_ops(machine)]
 
 
 def state_bytes(replicas: int, N: int, M: int, L: int, classes: int = CLASSES) -> int:
@@ -322,29 +254,29 @@ def _table(kernels: list[Kernel], gpu: Gpu, host: Host, state: float) -> None:
               f"{limits['bytes'] * 1e6:8.1f} {compute * 1e6:8.1f} {t * 1e6:7.1f}  {bound}")
 
 
+FLAGS = (("--h100-bandwidth", H100.spec_bandwidth, "H100 bytes/s (spec)"),
+         ("--h200-bandwidth", H200.spec_bandwidth, "H200 bytes/s (spec)"),
+         ("--attainable", ATTAINABLE, "share of the spec bandwidth attained"),
+         ("--fp32-tflops", H100.fp32 / 1e12, "CUDA cores"), ("--tf32-tflops", H100.tf32 / 1e12, "dense"),
+         ("--bf16-tflops", H100.bf16 / 1e12, "dense"), ("--launch-us", Host.launch * 1e6, "host time a launch"),
+         ("--graph-replay-us", Host.graph_replay * 1e6, "host time a graph replay"),
+         ("--kernel-floor-us", Host.kernel_floor * 1e6, "least device time a kernel"),
+         ("--steps", PAPER_STEPS, "MD steps of the projected run"))
+
+
 def _parse(argv: list[str] | None) -> tuple[argparse.Namespace, tuple[Gpu, ...], Host]:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    for key, default in FIG3.items():
+    for key, default in (*FIG3.items(), ("gemm-pixels", PIXELS), ("block-images", BLOCK_IMAGES),
+                         ("graph-steps", Host.graph_steps)):
         parser.add_argument(f"--{key}", type=int, default=default)
     parser.add_argument("--scheme", choices=sorted(UPDATE), default="baoa")
-    parser.add_argument("--gemm-pixels", type=int, default=PIXELS,
-                        help="pixels in the first layer's GEMMs (fewer where constant pixels leave them)")
-    parser.add_argument("--block-images", type=int, default=BLOCK_IMAGES, help="images per program of the passes")
-    parser.add_argument("--steps", type=float, default=PAPER_STEPS, help="MD steps of the projected run")
-    parser.add_argument("--h100-bandwidth", type=float, default=H100.spec_bandwidth, help="bytes/s (spec)")
-    parser.add_argument("--h200-bandwidth", type=float, default=H200.spec_bandwidth, help="bytes/s (spec)")
-    parser.add_argument("--attainable", type=float, default=ATTAINABLE, help="share of the spec bandwidth attained")
-    parser.add_argument("--fp32-tflops", type=float, default=H100.fp32 / 1e12)
-    parser.add_argument("--tf32-tflops", type=float, default=H100.tf32 / 1e12, help="dense")
-    parser.add_argument("--bf16-tflops", type=float, default=H100.bf16 / 1e12, help="dense")
-    parser.add_argument("--launch-us", type=float, default=Host.launch * 1e6, help="host time per kernel launch")
-    parser.add_argument("--graph-replay-us", type=float, default=Host.graph_replay * 1e6)
-    parser.add_argument("--graph-steps", type=int, default=Host.graph_steps)
-    parser.add_argument("--kernel-floor-us", type=float, default=Host.kernel_floor * 1e6)
+    for flag, default, text in FLAGS:
+        parser.add_argument(flag, type=float, default=default, help=text)
     args = parser.parse_args(argv)
-    if args.L < 3 or min(args.M, args.N, args.replicas, args.graph_steps, args.block_images) < 1 or not 1 <= args.gemm_pixels <= PIXELS:
-        parser.error(f"--L must be >= 3, --M, --N, --replicas, --graph-steps, --block-images >= 1 and "
-                     f"--gemm-pixels in 1..{PIXELS}")
+    if args.L < 3 or min(args.M, args.N, args.replicas, args.graph_steps, args.block_images) < 1:
+        parser.error("--L must be >= 3, and --M, --N, --replicas, --graph-steps, --block-images >= 1")
+    if not 1 <= args.gemm_pixels <= PIXELS:
+        parser.error(f"--gemm-pixels must be in 1..{PIXELS}, got {args.gemm_pixels}")
     if args.replicas % max(DEVICES):
         parser.error(f"--replicas must be divisible by {max(DEVICES)} (split evenly over {DEVICES} GPUs)")
     compute = dict(attainable=args.attainable, fp32=args.fp32_tflops * 1e12, tf32=args.tf32_tflops * 1e12,
@@ -353,6 +285,38 @@ def _parse(argv: list[str] | None) -> tuple[argparse.Namespace, tuple[Gpu, ...],
             replace(H200, spec_bandwidth=args.h200_bandwidth, **compute))
     host = Host(args.launch_us * 1e-6, args.graph_replay_us * 1e-6, args.graph_steps, args.kernel_floor_us * 1e-6)
     return args, gpus, host
+
+
+def _print_fused(fused: dict, R: int, gpu: Gpu, host: Host, state: float) -> None:
+    print(f"\nfused path (machine.backend=triton), {R} replicas on one {gpu.name} (model):")
+    split = fused[R, "split"]
+    others = [[fused[R, p][i] for p in ("fp32", "tf32")] for i in (0, 4)]
+    _table(split[:1] + others[0] + split[1:5] + others[1] + split[5:], gpu, host, state)
+    for p in FIRST_LAYER:
+        moved = sum(k.bytes for k in fused[R, p])
+        print(f"  step, first layer {p}: {gpu_time(fused[R, p], gpu, host) * 1e6:.1f} us on the GPU; its bytes "
+              f"alone {moved / gpu.bandwidth * 1e6:.1f} us ({moved / state:.2f} x the state)")
+
+
+def _lane_slots(N: int, L: int, scheme: str) -> str:
+    """K4's issue slots per padded lane of a hidden layer, by what issues them."""
+    upper = L / (L - 1)  # the output layer's share of the per-layer work
+    slots = {"dots": 3 * padded_width(max(N, CLASSES)), "forces": FORCE * upper, "update": UPDATE[scheme],
+             "Box-Muller": BOX_MULLER, "Philox": PHILOX_INT,
+             "other int": UPDATE_INT[scheme] + 4 * ADDRESS_INT + ADDRESS_INT * upper}
+    return ", ".join(f"{name} {n:.1f}" for name, n in slots.items()) + f"; {sum(slots.values()):.0f} in all"
+
+
+def _print_targets(hours: dict, fused: dict, R: int, gpus: tuple[Gpu, ...], host: Host, steps: float) -> None:
+    for gpu, d, limit in ((gpus[0], 1, 3.0), (gpus[1], 1, 2.0), (gpus[0], 2, 2.0)):
+        got = hours[gpu.name, d, "fused split"][1]
+        kernel, seconds, bound = binding(fused[R // d, "split"], gpu, host)
+        verdict = "reached" if got <= limit else (
+            f"not reached: the step needs {limit * 3600 / steps * 1e6:.0f} us, {kernel.key} {kernel.name} alone "
+            f"takes {seconds * 1e6:.0f} us ({bound}-bound) of the step's {got * 3600 / steps * 1e6:.0f} us "
+            f"({got / limit:.2f}x the target)")
+        print(f"target <= {limit:.0f} h on {d} x {gpu.name} (fused, split first layer, graphed): {got:.2f} h, "
+              + verdict)
 
 
 def main(argv: list[str] | None = None) -> dict:
@@ -367,65 +331,45 @@ def main(argv: list[str] | None = None) -> dict:
               f"{gpu.fp32 / 1e12:.0f}, TF32 {gpu.tf32 / 1e12:.0f}, bf16 {gpu.bf16 / 1e12:.0f} TFLOP/s (dense)")
     print(f"host: {host.launch * 1e6:.1f} us a launch; graphs of {host.graph_steps} steps at "
           f"{host.graph_replay * 1e6:.1f} us a replay; {host.kernel_floor * 1e6:.1f} us least per kernel")
-    eager = {r: eager_kernels(eager_machine(r, **shape)) for r in {R // d for d in DEVICES}}
+    per_device = {R // d for d in DEVICES}
     options = dict(scheme=args.scheme, gemm_pixels=args.gemm_pixels, block_images=args.block_images)
-    fused = {(r, p): fused_kernels(r, **shape, first_layer=p, **options)
-             for r in {R // d for d in DEVICES} for p in FIRST_LAYER}
+    fused = {(r, p): fused_kernels(r, **shape, first_layer=p, **options) for r in per_device for p in FIRST_LAYER}
+    eager = {r: eager_kernels(aten_traffic.eager_machine(r, **shape)) for r in per_device}
     for gpu in gpus:
-        print(f"\nfused path (machine.backend=triton), {R} replicas on one {gpu.name} (model):")
-        kernels = fused[R, "split"]
-        _table(kernels[:1] + [fused[R, p][0] for p in ("fp32", "tf32")] + kernels[1:5]
-               + [fused[R, p][4] for p in ("fp32", "tf32")] + kernels[5:], gpu, host, state)
-        for p in FIRST_LAYER:
-            moved = sum(k.bytes for k in fused[R, p])
-            print(f"  step, first layer {p}: {gpu_time(fused[R, p], gpu, host) * 1e6:.1f} us on the GPU; its bytes "
-                  f"alone {moved / gpu.bandwidth * 1e6:.1f} us ({moved / state:.2f} x the state)")
-    lane = (3 * padded_width(max(args.N, CLASSES)), FORCE * args.L / (args.L - 1), UPDATE[args.scheme], BOX_MULLER, PHILOX_INT,
-            UPDATE_INT[args.scheme] + 4 * ADDRESS_INT + ADDRESS_INT * args.L / (args.L - 1))
-    print("  K4's issue slots per padded lane of a hidden layer: " + ", ".join(
-        f"{name} {n:.1f}" for name, n in zip(("dots", "forces", "update", "Box-Muller", "Philox", "other int"), lane))
-        + f"; {sum(lane):.0f} in all")
-    launched = host.time(sum(k.launches for k in fused[R, "split"]), False)
+        _print_fused(fused, R, gpu, host, state)
+    print(f"  K4's issue slots per padded lane of a hidden layer: {_lane_slots(args.N, args.L, args.scheme)}")
+    launches = {"eager": sum(k.launches for k in eager[R]), "fused": sum(k.launches for k in fused[R, "split"])}
     small = next((r for r in range(1, R + 1) if gpu_time(fused_kernels(r, **shape, **options), gpus[0], host)
-                  >= launched), R)
+                  >= host.time(launches["fused"], False)), R)
     print(f"  without graphs the host's launches bind the fused step below {small} replicas per {gpus[0].name}")
-    counted = eager[R]
     by_name = Counter()
-    for k in counted:
+    for k in eager[R]:
         by_name[k.name] += k.bytes
-    total = sum(k.bytes for k in counted)
-    print(f"\neager path (machine.backend=torch), counted: {len(counted)} kernels, {total / 1e6:.0f} MB = "
+    total = sum(by_name.values())
+    print(f"\neager path (machine.backend=torch), counted: {len(eager[R])} kernels, {total / 1e6:.0f} MB = "
           f"{total / state:.1f} x the state; most: "
           + ", ".join(f"{name} {n / state:.1f}x" for name, n in by_name.most_common(4)))
     for gpu in gpus:
-        print(f"  {gpu.name}: {gpu_time(counted, gpu, host) * 1e6:.0f} us on the GPU per step")
-    launches = {"eager": sum(k.launches for k in counted), "fused": sum(k.launches for k in fused[R, "split"])}
-    print(f"\nhost per step: eager path {launches['eager']} launches = {host.time(launches['eager'], False) * 1e6:.0f} us,"
-          f" fused {launches['fused']} = {host.time(launches['fused'], False) * 1e6:.0f} us; from graphs "
-          f"{host.time(0, True) * 1e6:.2f} us ({host.graph_replay * 1e6:.0f} us / {host.graph_steps} steps)")
+        print(f"  {gpu.name}: {gpu_time(eager[R], gpu, host) * 1e6:.0f} us on the GPU per step")
+    print(f"\nhost per step: eager path {launches['eager']} launches = "
+          f"{host.time(launches['eager'], False) * 1e6:.0f} us, fused {launches['fused']} = "
+          f"{host.time(launches['fused'], False) * 1e6:.0f} us; from graphs {host.time(0, True) * 1e6:.2f} us "
+          f"({host.graph_replay * 1e6:.0f} us / {host.graph_steps} steps)")
     paths = {"eager": lambda r: eager[r]} | {f"fused {p}": lambda r, p=p: fused[r, p] for p in FIRST_LAYER}
     hours = {}
     print(f"\nFig. 3 projection, hours for {int(args.steps):,} steps of {R} replicas (model; launched / graphed):")
     print(f"  {'GPU':10s} {'devices':>7s}" + "".join(f"{name:>18s}" for name in paths))
     for gpu in gpus:
         for d in DEVICES:
-            cells = ""
             for name, kernels_at in paths.items():
-                pair = [args.steps * step_time(kernels_at(R // d), gpu, host, g) / 3600 for g in (False, True)]
-                hours[gpu.name, d, name] = tuple(pair)
-                cells += f"{pair[0]:10.2f} /{pair[1]:6.2f}"
-            print(f"  {gpu.name:10s} {d:7d}" + cells)
+                hours[gpu.name, d, name] = tuple(args.steps * step_time(kernels_at(R // d), gpu, host, graphed) / 3600
+                                                 for graphed in (False, True))
+            cells = (hours[gpu.name, d, name] for name in paths)
+            print(f"  {gpu.name:10s} {d:7d}" + "".join(f"{launched:10.2f} /{graphed:6.2f}"
+                                                        for launched, graphed in cells))
     print()
-    for gpu, d, limit in ((gpus[0], 1, 3.0), (gpus[1], 1, 2.0), (gpus[0], 2, 2.0)):
-        got = hours[gpu.name, d, "fused split"][1]
-        kernel, seconds, bound = binding(fused[R // d, "split"], gpu, host)
-        needed = limit * 3600 / args.steps
-        verdict = "reached" if got <= limit else (
-            f"not reached: the step needs {needed * 1e6:.0f} us, {kernel.key} {kernel.name} alone takes "
-            f"{seconds * 1e6:.0f} us ({bound}-bound) of the step's {got * 3600 / args.steps * 1e6:.0f} us "
-            f"({got / limit:.2f}x the target)")
-        print(f"target <= {limit:.0f} h on {d} x {gpu.name} (fused, split first layer, graphed): {got:.2f} h, {verdict}")
-    return {"state_bytes": state, "eager": counted, "fused": fused[R, "split"], "launches": launches,
+    _print_targets(hours, fused, R, gpus, host, args.steps)
+    return {"state_bytes": state, "eager": eager[R], "fused": fused[R, "split"], "launches": launches,
             "hours": hours, "gpus": gpus, "host": host}
 
 

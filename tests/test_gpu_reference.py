@@ -64,8 +64,15 @@ def _close_in_the_interpreter(got: torch.Tensor, want: torch.Tensor, moderate: t
     return same_nan and torch.allclose(got[moderate], want[moderate], rtol=1e-13, atol=1e-13, equal_nan=True)
 
 
+def _case_name(case: dict) -> str:
+    kwargs = case["kwargs"]
+    box = "no walls" if kwargs["bounds"] is None else "walls {:g},{:g}".format(*kwargs["bounds"])
+    counter = f" counter {kwargs['philox'][2]:#x}" if kwargs["philox"] else ""
+    return f"{case['dtype']} {kwargs['scheme']} {box} {case['mode']}{counter}"
+
+
 @needs_triton
-@pytest.mark.parametrize("index", range(len(SAVED["steps"])))
+@pytest.mark.parametrize("index", range(len(SAVED["steps"])), ids=[_case_name(c) for c in SAVED["steps"]])
 def test_the_triton_step_gives_the_reference(index):
     """Bit for bit (on a GPU also in float64: its fma rounds once)."""
     case = SAVED["steps"][index]

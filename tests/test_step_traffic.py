@@ -1,9 +1,10 @@
-"""The GPU step model (benchmarks/step_traffic.py) counts what the shapes and the ops imply."""
+"""The GPU step model (benchmarks/step_traffic.py, aten_traffic.py) counts what the shapes and the ops imply."""
 
 from __future__ import annotations
 
 import importlib.util
 
+import aten_traffic
 import pytest
 import step_traffic as model
 import torch
@@ -73,14 +74,14 @@ def test_the_host_binds_a_small_step_until_it_is_graphed():
 def test_the_eager_counter_reads_and_writes_what_an_op_touches():
     a, b, c, d = torch.ones(1000), torch.ones(1000), torch.ones(8, 16), torch.ones(16, 4)
     out = torch.empty(8, 4)
-    with model.TrafficCounter() as counter:
+    with aten_traffic.TrafficCounter() as counter:
         torch.add(a, b)             # reads two, writes one
         a.add_(b)                   # reads a and b, writes a
         torch.mm(c, d, out=out)     # writes out without reading it
         torch.empty_like(a)         # an allocation: no kernel
         a.view(10, 100)             # a view: no kernel
         b.copy_(a)                  # reads a, writes b
-    add, add_, mm, copy = counter.kernels
+    add, add_, mm, copy = counter.ops
     assert (add.read, add.written, add_.read, add_.written) == (8000, 4000, 8000, 4000)
     assert (mm.read, mm.written, mm.fma) == (4 * (128 + 64), 4 * 32, 8 * 4 * 16)
     assert (copy.read, copy.written) == (4000, 4000)
