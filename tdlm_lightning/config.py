@@ -18,6 +18,7 @@ from typing import Any
 from omegaconf import DictConfig, ListConfig, OmegaConf, open_dict
 
 from tdlm_lightning.kernels.backend import BACKENDS
+from tdlm_lightning.lightning.callbacks.replicas import VELOCITIES
 from tdlm_lightning.md import hyper, schedule
 from tdlm_lightning.md.clock import md_steps
 
@@ -119,6 +120,9 @@ SCHEMA: dict[str, Key] = {
                                check=_at_least(1)),
     "replicas.t_w": Key("null-or-float", "waiting time of the replica spawn", unit="MD time",
                         allowed="0 <= t_w < t_max, whole steps", check=_non_negative),
+    "replicas.velocities": Key("choice", "the replicas' velocities at t_w: fresh Maxwell-Boltzmann at kT (the "
+                               "paper's, a quench from the machine's kinetic temperature) or their sample's own "
+                               "(replicas then differ only by their noise)", choices=VELOCITIES),
     "observe.points_per_decade": Key("float", "measurements per decade of the log-spaced clock", allowed=">= 1",
                                      check=_at_least(1)),
     "observe.t_w_auto": Key("list", "extra waiting times with their own snapshot for c, C (no spawn)",

@@ -109,7 +109,8 @@ def observers(cfg: DictConfig, steps: RunSteps, recorder: RunRecorder, checkpoin
     obs = cfg.observe
     callbacks: list[L.Callback] = [TrainingMonitor(recorder, obs.points_per_decade)]
     if steps.spawn is not None:
-        callbacks.append(ReplicaSpawner(cfg.replicas.n_replicas, steps.spawn, checkpoint))
+        callbacks.append(ReplicaSpawner(cfg.replicas.n_replicas, steps.spawn, checkpoint, recorder,
+                                        cfg.replicas.velocities))
     if steps.waiting:
         callbacks.append(CorrelationMonitor(recorder, obs.points_per_decade, steps.waiting, spawn_t_w=steps.spawn_t_w,
                                             overlap_steps=steps.overlaps, test_overlaps=obs.test_overlaps))

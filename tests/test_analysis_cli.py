@@ -16,7 +16,7 @@ import pandas as pd
 import pytest
 
 from tdlm_lightning.analysis.cli import main
-from tdlm_lightning.analysis.phases import fit_xi_vs_ln_alpha
+from tdlm_lightning.analysis.phases import COLLAPSE_THRESHOLD, fit_xi_vs_ln_alpha
 
 REPO = Path(__file__).resolve().parents[1]
 SWEEPS = {"alpha": ["ln_alpha=1.0,1.5,2.0"], "t_w": ["replicas.t_w=0.2,0.5"]}
@@ -98,7 +98,7 @@ def test_phase_diagram_table_is_every_runs_layer_profile(analysed, tiny_sweeps):
     for column in ("q_star_normalised", "s2_star"):
         np.testing.assert_array_equal(merged[f"{column}_x"], merged[f"{column}_y"])
     assert set(grid.phase) <= {"liquid", "solid", "collapsed"}
-    assert ((grid.phase == "collapsed") == (grid.s2_star < 1 / math.e)).all()
+    assert ((grid.phase == "collapsed") == (grid.s2_star < COLLAPSE_THRESHOLD)).all()
     profile = pd.read_csv(analysed["alpha"] / "q_profiles_vs_ln_alpha.csv")
     assert {"q_star", "q_star_normalised", "s2_star", "phase"} <= set(profile.columns)
 

@@ -1,4 +1,4 @@
-"""Relaxation times, liquid/solid classification, the xi_s fit and complete-linkage clustering."""
+"""Relaxation times, the xi_s fit and complete-linkage clustering."""
 
 from __future__ import annotations
 
@@ -18,13 +18,7 @@ from tdlm_lightning.analysis.overlap_structure import (
     plot_pq,
     pq_split,
 )
-from tdlm_lightning.analysis.phases import (
-    COLLAPSE_THRESHOLD,
-    LIQUID_THRESHOLD,
-    classify_layers,
-    fit_xi_vs_ln_alpha,
-    solid_depth,
-)
+from tdlm_lightning.analysis.phases import fit_xi_vs_ln_alpha
 from tdlm_lightning.analysis.relaxation import relaxation_time, relaxation_times
 
 PPD = 10  # measurement points per decade
@@ -106,50 +100,7 @@ def test_relaxation_times_over_tidy_table():
         relaxation_times(pd.DataFrame(rows), "C")
 
 
-# --- liquid and solid layers ------------------------------------------------------------------
-
-U_PROFILE = [0.9, 0.6, 0.3, 0.1, 0.05, 0.1, 0.2, 1 / math.e, 0.8]  # L = 10: hidden layers 1..9
-
-
-def test_classify_u_shaped_profile():
-    table = classify_layers(U_PROFILE)
-    assert table["layer"].tolist() == list(range(1, 10))
-    # Layer 8 sits exactly at 1/e: liquid means strictly below.
-    assert table["phase"].tolist() == ["solid"] * 2 + ["liquid"] * 5 + ["solid"] * 2
-    mapping = dict(enumerate(U_PROFILE, start=1))
-    pd.testing.assert_frame_equal(classify_layers(dict(reversed(mapping.items()))), table)
-    # Paper's count: xi_l = 5 liquid hidden layers, xi_s = L - xi_l = 10 - 5.
-    assert solid_depth(U_PROFILE) == (5, 5)
-    assert solid_depth(U_PROFILE, threshold=0.04) == (10, 0)
-
-
-def test_collapsed_layers_are_told_from_liquid_ones():
-    # L = 6: solid boundaries, a liquid layer with large spins (S2 = 0.8), collapsed ones whose
-    # q_l* < 1/e follows from S2 < 1/e alone, and a layer just at the collapse threshold (not collapsed).
-    q_star = [0.9, 0.2, 0.05, 0.1, 0.7]
-    s2_star = [0.95, 0.8, 0.01, COLLAPSE_THRESHOLD, 0.9]
-    table = classify_layers(q_star, s2_star=s2_star)
-    assert table.columns.tolist() == ["layer", "q_star", "s2_star", "phase"]
-    assert table["phase"].tolist() == ["solid", "liquid", "collapsed", "liquid", "solid"]
-    assert classify_layers(q_star)["phase"].tolist() == ["solid", "liquid", "liquid", "liquid", "solid"]
-    # The labels follow the thresholds; a mapping in any order gives the same table.
-    assert classify_layers(q_star, s2_star=s2_star, collapse_threshold=0.85)["phase"].tolist() == \
-        ["solid", "collapsed", "collapsed", "collapsed", "solid"]
-    mapping = dict(reversed(list(enumerate(s2_star, start=1))))
-    pd.testing.assert_frame_equal(classify_layers(q_star, s2_star=mapping), table)
-    # xi_s is the paper's count whatever the collapse label: xi_l counts every layer with q_l* < 1/e.
-    assert solid_depth(q_star) == (3, 3)
-    with pytest.raises(ValueError, match="s2_star"):
-        classify_layers(q_star, s2_star=s2_star[:-1])
-    with pytest.raises(ValueError, match="s2_star"):
-        classify_layers(q_star, s2_star=[0.5, 0.5, np.nan, 0.5, 0.5])
-    assert COLLAPSE_THRESHOLD == LIQUID_THRESHOLD == 1 / math.e
-
-
-@pytest.mark.parametrize("q_star", [{1: 0.5, 3: 0.5}, [0.5, np.nan], [], [[0.5]]])
-def test_profile_rejects_bad_q_star(q_star):
-    with pytest.raises(ValueError, match="q_star"):
-        solid_depth(q_star)
+# --- the xi_s fit (the phases themselves: tests/test_phases.py) -------------------------------
 
 
 def test_fit_recovers_exact_line():

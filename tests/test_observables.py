@@ -294,6 +294,46 @@ def test_bad_input_raises_naming_argument():
         obs.global_average(torch.zeros(R, 0))
 
 
+def test_local_fields_match_loop():
+    """h_l = J_l S_{l-1} on the training images, S_0 = images, for the hidden layers 1..L-1."""
+    depth, n_input, n_out = 4, 7, 2
+    state = TdlmState(_uniform(depth - 1, R, N, M, seed=20), _uniform(R, N, n_input, seed=21),
+                      _uniform(depth - 2, R, N, N, seed=22), _uniform(R, n_out, N, seed=23))
+    images = torch.where(_uniform(M, n_input, seed=24) > 0, 1.0, -1.0).double()
+    fields = obs.local_fields(state, images)
+    assert len(fields) == depth - 1
+    J = [state.J_in.numpy(), *state.J_mid.numpy(), state.J_out.numpy()]
+    for r in range(R):
+        x = images.numpy().T  # [N_0, M]
+        for l, h in enumerate(fields, start=1):
+            expected = np.array([[sum(J[l - 1][r, i, k] * x[k, mu] for k in range(x.shape[0])) for mu in range(M)]
+                                 for i in range(N)])
+            np.testing.assert_allclose(h[r].numpy(), expected, rtol=1e-12, atol=1e-12)
+            x = state.S[l - 1, r].numpy()
+
+
+def test_small_share_counts_strictly_below_the_cut():
+    x = torch.tensor([[-0.2, -0.1, -0.05, 0.0, 0.05, 0.1, 0.3, 0.9], [0.01] * 8], dtype=torch.float64)
+    np.testing.assert_array_equal(obs.small_share(x, 0.1).numpy(), [3 / 8, 1.0])
+    with pytest.raises(ValueError, match="cut"):
+        obs.small_share(x, 0.0)
+    with pytest.raises(ValueError, match="x must be"):
+        obs.small_share(torch.zeros(3), 0.1)
+
+
+def test_value_histogram_of_uniform_spins_is_flat():
+    """U(-1, 1) values: P(S) = 1/2 on [-1, 1]. 10 bins of ~1e4 counts each: every bin within 5 std
+    (sqrt(1e4) = 100 counts, 5%) of the flat value."""
+    x = _uniform(R, 100, 100, seed=25)
+    counts = obs.value_histogram(x, 10)
+    assert counts.dtype == torch.float64 and counts.sum() == x.numel()
+    density = counts / (counts.sum() * 0.2)
+    np.testing.assert_allclose(density.numpy(), 0.5, rtol=0.05)
+    assert obs.value_histogram(torch.tensor([1.5, -2.0, 0.0]), 4).sum() == 1  # outside [-1, 1]: not counted
+    with pytest.raises(ValueError, match="bins"):
+        obs.value_histogram(x, 0)
+
+
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
 def test_cuda_matches_cpu():
     x = _uniform(R, M, N, dtype=torch.float32, seed=15)

@@ -9,6 +9,7 @@ import pandas as pd
 import pytest
 import torch
 
+from tdlm_lightning.analysis.phases import COLLAPSE_THRESHOLD
 from tdlm_lightning.lightning.callbacks.correlations import CorrelationMonitor
 from tdlm_lightning.lightning.callbacks.replicas import ReplicaSpawner
 from tdlm_lightning.physics.observables import cross_sample_pairs, within_sample_pairs
@@ -30,18 +31,22 @@ def spawned_run(tmp_path_factory):
     optimizer_before = None
 
     class Probe(ReplicaSpawner):
-        """Records the optimizer and parameters around the spawn."""
+        """Records the optimizer, parameters, kinetic temperature and spin velocities before the spawn."""
 
         def _maybe_spawn(self, trainer, machine):
             nonlocal optimizer_before
             if machine.md_step == self.t_w_step and machine.n_replicas == 1:
-                optimizer_before = (trainer.optimizers[0], [id(p) for p in machine.parameters()])
+                optimizer = trainer.optimizers[0]
+                optimizer_before = (optimizer, [id(p) for p in machine.parameters()],
+                                    float(optimizer.kinetic_temperature()), optimizer.state[machine.S]["velocity"].clone())
             super()._maybe_spawn(trainer, machine)
 
     callbacks = run.trainer.callbacks
     index = next(i for i, c in enumerate(callbacks) if isinstance(c, ReplicaSpawner))
-    assert callbacks[index].t_w_step == 20  # t_w = 0.2 at dt = 0.01, converted by the config
-    callbacks[index] = Probe(N_REPLICAS, callbacks[index].t_w_step)
+    spawner = callbacks[index]
+    assert spawner.t_w_step == 20  # t_w = 0.2 at dt = 0.01, converted by the config
+    assert spawner.velocities == "maxwell" and spawner.recorder is not None  # the defaults, wired by the run
+    callbacks[index] = Probe(N_REPLICAS, spawner.t_w_step, recorder=spawner.recorder)
     execute(run)
     return run, run_dir, pd.read_csv(run_dir / "metrics.csv"), optimizer_before
 
@@ -52,7 +57,7 @@ def rows(frame, quantity, t_w=0.2):
 
 def test_spawn_keeps_optimizer_parameters_and_step_count(spawned_run):
     run, _, _, before = spawned_run
-    optimizer, param_ids = before
+    optimizer, param_ids, _, _ = before
     assert run.trainer.optimizers[0] is optimizer
     assert [id(p) for p in run.machine.parameters()] == param_ids
     assert run.machine.n_total == N_SAMPLES * N_REPLICAS
@@ -156,9 +161,12 @@ def test_mean_square_and_normalised_overlap_are_logged_and_sane(spawned_run):
     assert (layers.q_star_normalised.abs() <= 1 + 1e-6).all()
     # |q^ab| <= sqrt(q^aa q^bb) <= (q^aa + q^bb) / 2, so the pair mean q_l* is at most <S_l^2>.
     assert (layers.q_star <= layers.s2_star + 1e-6).all()
-    collapsed = layers.s2_star < 1 / math.e
+    # The phase follows the two axes of `analysis.phases`: size, then the self-normalised overlap.
+    collapsed = layers.s2_star < COLLAPSE_THRESHOLD
     assert (layers.phase[collapsed] == "collapsed").all()
-    assert (layers.phase[~collapsed] != "collapsed").all()
+    solid = ~collapsed & (layers.q_star_normalised >= 1 / math.e)
+    assert (layers.phase[solid] == "solid").all()
+    assert (layers.phase[~collapsed & ~solid] == "liquid").all()
 
     events = EventAccumulator(str(run_dir / "tensorboard"))
     events.Reload()
@@ -186,3 +194,173 @@ def test_aging_correlations_decay_slower_for_larger_waiting_times(tiny_config, t
     assert (late[10.0] > late[2.0]).all()
     normalised = late / c.iloc[0]
     assert (normalised[10.0] > normalised[2.0]).all()
+
+
+# --- the quench at t_w, and replicas that inherit their sample's velocities ----------------------
+
+
+def test_quench_depth_is_recorded_at_the_spawn(spawned_run):
+    """T_kin(t_w) / kT just before the spawn: of all degrees of freedom (layer 0, the optimizer's own
+    kinetic temperature) and of each hidden layer's spins, in metrics.csv, layers.csv and run.json."""
+    import json
+
+    run, run_dir, frame, before = spawned_run
+    _, _, kinetic, spin_velocity = before
+    kT = run.cfg.dynamics.temperature
+    quench = frame[frame.quantity == "quench_depth"].sort_values("layer")
+    assert quench.t_w.unique().tolist() == [0.2] and quench.t.unique().tolist() == [0.0]
+    assert quench.step.unique().tolist() == [20] and quench.layer.tolist() == list(range(run.cfg.machine.depth))
+    # Every replica has as many degrees of freedom, so the mean over samples is the global value (the
+    # optimizer sums float32 squares, the record float64 ones: they agree to float32 round-off).
+    assert quench.query("layer == 0")["mean"].item() == pytest.approx(kinetic / kT, rel=1e-6)
+    per_layer = run.cfg.dynamics.mass * spin_velocity.double().square().mean(dim=(1, 2, 3)) / kT
+    np.testing.assert_allclose(quench.query("layer > 0")["mean"], per_layer.numpy(), rtol=1e-9)
+    layers = pd.read_csv(run_dir / "layers.csv")
+    np.testing.assert_allclose(layers.quench_depth, per_layer.numpy(), rtol=1e-9)
+    summary = json.loads((run_dir / "run.json").read_text())["summary"]
+    assert summary["quench_depth"] == pytest.approx(kinetic / kT, rel=1e-6)
+    assert summary["xi_s"] + summary["xi_l"] + summary["xi_c"] == run.cfg.machine.depth
+
+
+def test_small_fields_and_spin_histograms_are_logged(spawned_run):
+    """The share of local fields |h_l| < 0.1 on the training clock and in layers.csv; P(S_l) and the
+    cooling figure at the end."""
+    from tdlm_lightning.physics.observables import local_fields
+
+    run, run_dir, frame, _ = spawned_run
+    small = frame[frame.quantity == "small_fields"]
+    assert set(small.step) == set(frame[frame.quantity == "S2"].step)
+    assert ((small["mean"] >= 0) & (small["mean"] <= 1)).all()
+    fields = local_fields(run.machine.state, run.machine.images)  # the state at t_max
+    share = [(h.abs() < 0.1).double().mean(dim=(1, 2)).reshape(N_SAMPLES, N_REPLICAS).mean(dim=1).mean()
+             for h in fields]
+    layers = pd.read_csv(run_dir / "layers.csv")
+    np.testing.assert_allclose(layers.small_fields_star, torch.stack(share).numpy(), rtol=1e-6)
+    for name in ("cooling", "small_fields_layers", "spin_histograms"):
+        assert (run_dir / "figures" / f"{name}.png").stat().st_size > 1000
+
+
+def _small_machine(n_samples: int = 2, temperature: float = 1e-3):
+    """A standalone machine on the torch backend with its own integrator, seeded."""
+    from types import SimpleNamespace
+
+    from tdlm_lightning.lightning.machine import ThermalMachine
+
+    g = torch.Generator().manual_seed(3)
+    images = lambda n: torch.where(torch.rand(n, 784, generator=g) > 0.5, 1.0, -1.0)  # noqa: E731
+    labels = lambda n: torch.eye(2)[torch.randint(0, 2, (n,), generator=g)] * 2 - 1  # noqa: E731
+    machine = ThermalMachine(width=3, depth=4, n_train=12, n_samples=n_samples, dt=1e-2, temperature=temperature,
+                             friction=1.0, backend="torch", t_max=1.0, seed=5)
+    machine.set_boundaries(SimpleNamespace(train_images=images(12), train_labels=labels(12),
+                                           test_images=images(2), test_labels=labels(2)))
+    torch.manual_seed(11)  # the integrator's generator is seeded from the global one
+    return machine, machine.make_optimizer(noise="torch")
+
+
+def _parent_noise(machine):
+    """A torch-stream draw in which every replica gets its sample's noise: what the sample alone would
+    draw from the same generator (one draw per element of one replica per sample, repeated N_r times)."""
+    from tdlm_lightning.physics.state import REPLICA_DIM
+
+    def draw(source, segments):
+        n_r = machine.n_replicas
+        pieces = []
+        for name, dim in REPLICA_DIM.items():
+            p = getattr(machine, name)
+            shape = list(p.shape)
+            shape[dim] //= n_r
+            noise = torch.randn(shape, generator=source.generator, dtype=p.dtype)
+            pieces.append(noise.repeat_interleave(n_r, dim=dim).flatten())
+        flat = torch.cat(pieces)
+        assert sum(shape.numel() for _, shape, _ in segments) == flat.numel()  # the step's noise is the state's
+        views, start = [], 0
+        for _, shape, std in segments:
+            views.append(flat[start:start + shape.numel()].view(shape) * std)
+            start += shape.numel()
+        return views
+
+    return draw
+
+
+def _state(machine, optimizer):
+    return [p.detach().clone() for p in machine.parameters()] + \
+        [optimizer.state[p]["velocity"].clone() for p in machine.parameters()]
+
+
+@pytest.mark.parametrize("velocities", ["inherit", "maxwell"])
+def test_inherited_velocities_and_the_same_noise_reproduce_the_parent_bit_for_bit(monkeypatch, velocities):
+    """Replicas of one sample differ only through their noise. Given their sample's velocities and,
+    step by step, the noise the sample alone would draw, every replica follows the unspawned sample
+    bit for bit; with fresh Maxwell velocities (the control) none does."""
+    from tdlm_lightning.lightning.callbacks.replicas import inherit_velocities
+    from tdlm_lightning.md.noise import NoiseSource
+    from tdlm_lightning.physics.state import REPLICA_DIM
+
+    n_r, before, after = 3, 7, 25
+    parent, parent_optimizer = _small_machine()
+    monkeypatch.setattr(NoiseSource, "draw", _parent_noise(parent))
+    parent.integrate(before + after, parent_optimizer)
+    expected = _state(parent, parent_optimizer)
+
+    spawned, optimizer = _small_machine()
+    monkeypatch.setattr(NoiseSource, "draw", _parent_noise(spawned))
+    spawned.integrate(before, optimizer)
+    if velocities == "inherit":
+        inherit_velocities(spawned, n_r)
+    else:
+        spawned.spawn_replicas(n_r)
+    spawned.integrate(after, optimizer)
+    got = _state(spawned, optimizer)
+
+    dims = list(REPLICA_DIM.values()) * 2
+    for want, have, dim in zip(expected, got, dims):
+        for r in range(n_r):
+            replica = have.index_select(dim, torch.arange(r, have.shape[dim], n_r))  # replica r of every sample
+            assert torch.equal(replica, want) == (velocities == "inherit")
+
+
+def test_inherited_replicas_start_with_their_samples_velocities_and_part_by_their_noise():
+    """On the default (philox) stream each replica draws its own noise: inherited replicas start
+    identical, positions and velocities, and differ after one step; at kT = 0 (no noise) they never do."""
+    from tdlm_lightning.lightning.callbacks.replicas import inherit_velocities
+    from tdlm_lightning.physics.state import REPLICA_DIM
+
+    for temperature, part in ((1e-3, True), (0.0, False)):
+        machine, _ = _small_machine(temperature=temperature)
+        optimizer = machine.make_optimizer()
+        assert optimizer.noise_stream == "philox"
+        machine.integrate(5, optimizer)
+        parents = _state(machine, optimizer)
+        inherit_velocities(machine, 2)
+        for want, have, dim in zip(parents, _state(machine, optimizer), list(REPLICA_DIM.values()) * 2):
+            assert torch.equal(have, want.repeat_interleave(2, dim=dim))
+        machine.integrate(1, optimizer)
+        S = machine.S.detach()  # [L-1, R, N, M], replicas 2s and 2s + 1 of sample s
+        assert (not torch.equal(S[:, 0::2], S[:, 1::2])) == part
+
+
+def test_an_inheriting_run_keeps_the_temperature_that_a_maxwell_spawn_quenches(tiny_config, tmp_path):
+    """replicas.velocities reaches the spawn: right after it, the kinetic temperature is the machine's
+    own with `inherit` and about kT with `maxwell` (fresh velocities for 6 x ~600 degrees of freedom)."""
+    kinetic = {}
+    for velocities in ("maxwell", "inherit"):
+        cfg = tiny_config("replicas.n_replicas=3", "replicas.t_w=0.5", "t_max=0.51", "dynamics.temperature=1e-4",
+                          f"replicas.velocities={velocities}")
+        execute(build_run(cfg, tmp_path / velocities))
+        frame = pd.read_csv(tmp_path / velocities / "metrics.csv")
+        depth = frame[(frame.quantity == "quench_depth") & (frame.layer == 0)]["mean"].item()
+        after = frame[frame.quantity == "kinetic_temperature"].sort_values("step")["mean"].iloc[-1] / 1e-4
+        kinetic[velocities] = depth, after
+    assert kinetic["maxwell"][0] == pytest.approx(kinetic["inherit"][0], rel=1e-12)  # the same run up to t_w
+    assert kinetic["maxwell"][0] > 10  # hot before the spawn: a deep quench
+    assert kinetic["maxwell"][1] == pytest.approx(1.0, abs=0.2)
+    assert kinetic["inherit"][1] == pytest.approx(kinetic["inherit"][0], rel=0.2)
+
+
+def test_an_unknown_velocities_choice_is_refused_before_any_compute(tiny_config, tmp_path):
+    from tdlm_lightning.config import ConfigError
+
+    cfg = tiny_config("replicas.n_replicas=2", "replicas.t_w=0.5", "replicas.velocities=keep")
+    with pytest.raises(ConfigError, match="replicas.velocities"):
+        build_run(cfg, tmp_path / "run")
+    assert not (tmp_path / "run").exists()

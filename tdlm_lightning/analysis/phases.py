@@ -1,14 +1,23 @@
-"""Liquid, solid and collapsed layers from the q_l* profile, and the xi_s ~ ln alpha law (Eq. 1, Fig. 1b, 3d).
+"""Liquid, solid and collapsed layers at t*, and the xi_s ~ ln alpha law (Eq. 1, Fig. 1b, 3d).
 
-A hidden layer l is liquid when q_l* = q_l(t*, t_w) < 1/e and solid otherwise (main text,
-"Layer-dependent training dynamics"). The paper then writes xi_s = L - xi_l with xi_l the number
-of liquid layers; q_l* exists only for the L - 1 hidden layers, so xi_s counts the solid hidden
-layers plus one. We keep the paper's count, so that xi_s is comparable with Fig. 1b; the +1 only
-shifts the intercept of the xi_s(ln alpha) fit, not its slope.
+A hidden layer's phase has two axes, and one number cannot name it:
 
-Since q_l^{ab} <= sqrt(q_l^{aa} q_l^{bb}), a layer whose spins have shrunk, <S_l^2>(t*) below
-`COLLAPSE_THRESHOLD`, has q_l* below 1/e whatever its dynamics. Given <S_l^2>(t*), such a layer
-is labelled "collapsed" instead of liquid; it still counts as not solid, so xi_s is unchanged.
+* **size**: a layer is *collapsed* where its spins are small against the scale of spins that
+  carry no structure. Spins drawn from U(-1, 1), the initial state, have <S^2> = 1/3
+  (`RANDOM_MEAN_SQUARE`); a layer is collapsed where <S_l^2>(t*) has fallen more than a factor e
+  below that, <S_l^2>(t*) < `COLLAPSE_THRESHOLD` = 1/(3e) ~ 0.12. A decorrelated layer of
+  U(-1, 1)-sized spins is not collapsed.
+* **order**: among the layers that are not collapsed, a layer is *liquid* where its overlap at
+  t* is below 1/e and *solid* otherwise (main text, "Layer-dependent training dynamics"). The
+  overlap is the self-normalised one, q_l^{ab} / sqrt(q_l^{aa} q_l^{bb}) averaged over the pairs,
+  which the size of the spins cannot fake: the raw q_l^{ab} is bounded by the mean square, so
+  raw q_l* < 1/e follows from <S_l^2> < 1/e whatever the dynamics. Without the self-normalised
+  overlap the raw q_l* is used, the paper's own test (the two agree for spins near +/-1).
+
+The paper writes xi_s = L - xi_l with xi_l the number of liquid layers; q_l* exists only for the
+L - 1 hidden layers, so xi_s counts the solid hidden layers plus one. We keep the paper's count,
+so that xi_s is comparable with Fig. 1b (the +1 shifts the intercept of the xi_s(ln alpha) fit,
+not its slope), and count the collapsed layers apart: xi_s + xi_l + xi_c = L.
 """
 
 from __future__ import annotations
@@ -20,12 +29,14 @@ import numpy as np
 import pandas as pd
 
 QStar = Mapping[int, float] | Sequence[float] | np.ndarray
+PHASES = ("liquid", "solid", "collapsed")
 
 LIQUID_THRESHOLD = 1 / math.e
-"""q_l* below it: not solid (the paper's liquid/solid line)."""
-COLLAPSE_THRESHOLD = 1 / math.e
-"""<S_l^2>(t*) below it: collapsed. At this size the bound sqrt(q^aa q^bb) is itself below the
-liquid line, so q_l* < 1/e says nothing about the layer's dynamics."""
+"""The overlap at t* below which a layer that is not collapsed is liquid (the paper's 1/e line)."""
+RANDOM_MEAN_SQUARE = 1 / 3
+"""<S^2> of spins drawn from U(-1, 1): the size of spins that carry no structure."""
+COLLAPSE_THRESHOLD = RANDOM_MEAN_SQUARE / math.e
+"""<S_l^2>(t*) below it, 1/e of the U(-1, 1) value: collapsed."""
 
 
 def _profile(q_star: QStar, name: str = "q_star") -> tuple[np.ndarray, np.ndarray]:
@@ -47,34 +58,56 @@ def _profile(q_star: QStar, name: str = "q_star") -> tuple[np.ndarray, np.ndarra
     return layers, values
 
 
-def classify_layers(q_star: QStar, threshold: float = LIQUID_THRESHOLD, s2_star: QStar | None = None,
-                    collapse_threshold: float = COLLAPSE_THRESHOLD) -> pd.DataFrame:
-    """One row per hidden layer: layer, q_star, phase; with s2_star (<S_l^2>(t*)) also an s2_star column.
+def _matching(values: QStar | None, name: str, n_layers: int) -> np.ndarray | None:
+    """A second per-layer profile, checked to cover the same hidden layers as q_star."""
+    if values is None:
+        return None
+    layers, profile = _profile(values, name)
+    if layers.size != n_layers:
+        raise ValueError(f"{name} covers layers 1..{layers.size}, q_star covers 1..{n_layers}")
+    return profile
 
-    phase is "collapsed" where s2_star < collapse_threshold, else "liquid" where q_star < threshold,
-    else "solid". Without s2_star no layer is called collapsed.
+
+def classify_layers(q_star: QStar, threshold: float = LIQUID_THRESHOLD, s2_star: QStar | None = None,
+                    collapse_threshold: float = COLLAPSE_THRESHOLD,
+                    q_normalised: QStar | None = None) -> pd.DataFrame:
+    """One row per hidden layer: layer, q_star, [q_star_normalised], [s2_star], phase.
+
+    phase is "collapsed" where s2_star (<S_l^2>(t*)) < collapse_threshold; else "liquid" where the
+    overlap is below threshold and "solid" otherwise, the overlap being q_normalised (the
+    self-normalised q_l*) where given, else q_star. Without s2_star no layer is called collapsed.
     """
     layers, values = _profile(q_star)
-    phase = np.where(values < threshold, "liquid", "solid")
-    if s2_star is None:
-        return pd.DataFrame({"layer": layers, "q_star": values, "phase": phase})
-    s2_layers, squares = _profile(s2_star, "s2_star")
-    if s2_layers.size != layers.size:
-        raise ValueError(f"s2_star covers layers 1..{s2_layers.size}, q_star covers 1..{layers.size}")
-    phase = np.where(squares < collapse_threshold, "collapsed", phase)
-    return pd.DataFrame({"layer": layers, "q_star": values, "s2_star": squares, "phase": phase})
+    normalised = _matching(q_normalised, "q_normalised", layers.size)
+    squares = _matching(s2_star, "s2_star", layers.size)
+    overlap = values if normalised is None else normalised
+    phase = np.where(overlap < threshold, "liquid", "solid")
+    if squares is not None:
+        phase = np.where(squares < collapse_threshold, "collapsed", phase)
+    table = pd.DataFrame({"layer": layers, "q_star": values})
+    if normalised is not None:
+        table["q_star_normalised"] = normalised
+    if squares is not None:
+        table["s2_star"] = squares
+    table["phase"] = phase
+    return table
 
 
-def solid_depth(q_star: QStar, threshold: float = LIQUID_THRESHOLD) -> tuple[int, int]:
-    """(xi_s, xi_l): xi_l hidden layers with q_l* < threshold (liquid or collapsed), xi_s = L - xi_l
-    with L = number of hidden layers + 1.
+def solid_depth(phase: Sequence[str]) -> tuple[int, int, int]:
+    """(xi_s, xi_l, xi_c) of the hidden layers' phases (1..L-1, as `classify_layers` gives them):
+    xi_l liquid and xi_c collapsed layers, xi_s = L - xi_l - xi_c with L = number of hidden layers + 1.
 
     These are counts, not contiguous penetration depths from each boundary; for the paper's
     U-shaped profiles the two agree.
     """
-    layers, values = _profile(q_star)
-    xi_l = int(np.count_nonzero(values < threshold))
-    return layers.size + 1 - xi_l, xi_l
+    phase = list(phase)
+    if not phase:
+        raise ValueError("phase is empty: give one phase per hidden layer 1..L-1")
+    unknown = sorted(set(phase) - set(PHASES))
+    if unknown:
+        raise ValueError(f"phase must be one of {list(PHASES)}, got {unknown}")
+    xi_l, xi_c = phase.count("liquid"), phase.count("collapsed")
+    return len(phase) + 1 - xi_l - xi_c, xi_l, xi_c
 
 
 def fit_xi_vs_ln_alpha(ln_alpha: Sequence[float] | np.ndarray, xi_s: Sequence[float] | np.ndarray) -> dict[str, float]:

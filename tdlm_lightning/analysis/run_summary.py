@@ -1,4 +1,5 @@
-"""Per-run physics from a run's tidy table: E*, A*, tau_l^c, tau_l^C, q_l*, liquid/solid/collapsed layers.
+"""Per-run physics from a run's tidy table: E*, A*, tau_l^c, tau_l^C, q_l*, liquid/solid/collapsed layers,
+the quench depth at the spawn.
 
 Written next to the run's metrics.csv as `relaxation.csv` (quantity, layer, t_w, tau: the paper's
 un-normalised 1/e crossing; tau_normalised: the 1/e crossing of c(t, t_w) / c(0, t_w)) and
@@ -31,9 +32,11 @@ def final_values(frame: pd.DataFrame, quantity: str, t_w: float | None = None) -
 
 # layers.csv, one row per hidden layer at t*: q_l* (raw, as the paper), the self-normalised
 # q_l^{ab} / sqrt(q_l^{aa} q_l^{bb}) (pair mean), the mean square <S_l^2>, the test-time overlap,
-# and the phase (liquid, solid or collapsed: `analysis.phases`).
+# the share of local fields |h_l| < 0.1, the phase (liquid, solid or collapsed: `analysis.phases`),
+# and the quench depth T_kin / kT of the layer's spins just before the spawn at t_w.
 LAYER_COLUMNS = ["layer", "q_star", "q_star_sem", "q_star_normalised", "q_star_normalised_sem", "s2_star",
-                 "s2_star_sem", "q_test_star", "q_test_star_sem", "phase"]
+                 "s2_star_sem", "q_test_star", "q_test_star_sem", "small_fields_star", "small_fields_star_sem",
+                 "phase", "quench_depth", "quench_depth_sem"]
 
 
 def _at_step(frame: pd.DataFrame, quantity: str, step: int, t_w: float | None = None) -> pd.DataFrame:
@@ -42,6 +45,11 @@ def _at_step(frame: pd.DataFrame, quantity: str, step: int, t_w: float | None = 
     if t_w is not None:
         rows = rows[rows.t_w == t_w]
     return rows.set_index("layer")[["mean", "sem"]]
+
+
+def _complete(profile: pd.DataFrame, column: str) -> dict[int, float] | None:
+    """A profile column as {layer: value}, or None where a layer lacks it."""
+    return dict(zip(profile.layer, profile[column])) if profile[column].notna().all() else None
 
 
 def layer_profile(frame: pd.DataFrame, t_w: float) -> pd.DataFrame:
@@ -55,13 +63,16 @@ def layer_profile(frame: pd.DataFrame, t_w: float) -> pd.DataFrame:
     layers = q.layer.astype(int).to_numpy()
     profile = pd.DataFrame({"layer": layers, "q_star": q["mean"].to_numpy(), "q_star_sem": q["sem"].to_numpy()})
     for column, quantity, when in (("q_star_normalised", "q_normalised", t_w), ("s2_star", "S2", None),
-                                   ("q_test_star", "q_test", t_w)):
+                                   ("q_test_star", "q_test", t_w), ("small_fields_star", "small_fields", None)):
         values = _at_step(frame, quantity, step, when)
         profile[column] = profile.layer.map(values["mean"]).astype(float)
         profile[f"{column}_sem"] = profile.layer.map(values["sem"]).astype(float)
-    # A table without S2 gets no collapse test.
-    squares = dict(zip(layers, profile.s2_star)) if profile.s2_star.notna().all() else None
-    profile["phase"] = classify_layers(dict(zip(layers, profile.q_star)), s2_star=squares).phase.to_numpy()
+    quench = frame[frame.quantity == "quench_depth"].drop_duplicates("layer", keep="last").set_index("layer")
+    profile["quench_depth"] = profile.layer.map(quench["mean"]).astype(float)
+    profile["quench_depth_sem"] = profile.layer.map(quench["sem"]).astype(float)
+    # A table without S2 gets no collapse test, one without q_normalised the raw overlap's test.
+    profile["phase"] = classify_layers(dict(zip(layers, profile.q_star)), s2_star=_complete(profile, "s2_star"),
+                                       q_normalised=_complete(profile, "q_star_normalised")).phase.to_numpy()
     return profile[LAYER_COLUMNS]
 
 
@@ -84,10 +95,14 @@ def summarize_run(frame: pd.DataFrame, depth: int, spawn_t_w: float | None, run_
     if not profile.empty:
         if len(profile) != depth - 1:
             raise ValueError(f"q_l* covers layers {list(profile.layer)}, expected 1..{depth - 1}")
-        xi_s, xi_l = solid_depth(dict(zip(profile.layer, profile.q_star)))
+        xi_s, xi_l, xi_c = solid_depth(profile.phase)
         per_layer = {name: dict(zip(map(int, profile.layer), profile[name].tolist()))
-                     for name in ("q_star", "q_star_normalised", "s2_star", "phase")}
-        summary.update(xi_s=xi_s, xi_l=xi_l, **per_layer)
+                     for name in ("q_star", "q_star_normalised", "s2_star", "small_fields_star", "phase",
+                                  "quench_depth")}
+        summary.update(xi_s=xi_s, xi_l=xi_l, xi_c=xi_c, **per_layer)
+    quench = frame[(frame.quantity == "quench_depth") & (frame.layer == 0)]
+    if not quench.empty:  # T_kin(t_w) / kT of all degrees of freedom, just before the spawn
+        summary.update(quench_depth=float(quench["mean"].iloc[0]), quench_depth_sem=float(quench["sem"].iloc[0]))
     if run_dir is not None:
         files = RunDir(run_dir)
         atomic_write_csv(files.relaxation, taus)

@@ -12,6 +12,10 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import pandas as pd  # noqa: E402
+import torch  # noqa: E402
+from torch import Tensor  # noqa: E402
+
+from tdlm_lightning.analysis.phases import COLLAPSE_THRESHOLD, RANDOM_MEAN_SQUARE  # noqa: E402
 
 INV_E = 1 / math.e
 
@@ -40,9 +44,8 @@ def plot_training(frame: pd.DataFrame) -> plt.Figure:
     return fig
 
 
-def _layer_figure(rows: pd.DataFrame, **labels: str) -> plt.Figure:
-    """One line per layer (layer 0 as the dashed global mean) against log t, with the 1/e line."""
-    fig, ax = plt.subplots(figsize=(5.5, 4))
+def _draw_layers(ax: plt.Axes, rows: pd.DataFrame, lines: tuple[tuple[float, str], ...] = ((INV_E, "1/e"),)) -> None:
+    """One line per layer (layer 0 as the dashed global mean) against log t, with horizontal reference lines."""
     cmap = plt.get_cmap("viridis")
     layers = sorted(l for l in rows.layer.unique() if l > 0)
     for k, layer in enumerate(layers):
@@ -50,10 +53,18 @@ def _layer_figure(rows: pd.DataFrame, **labels: str) -> plt.Figure:
         ax.plot(r.t, r["mean"], color=cmap(k / max(1, len(layers) - 1)), lw=1, label=f"l={layer}")
     glob = rows[rows.layer == 0]
     ax.plot(glob.t, glob["mean"], color="k", lw=2, ls="--", label="global")
-    ax.axhline(INV_E, color="r", lw=0.6, ls=":", label="1/e")
+    for (value, label), style in zip(lines, (":", "-.")):
+        ax.axhline(value, color="r", lw=0.6, ls=style, label=label)
     ax.set_xscale("log")
-    ax.set(**labels)
     ax.legend(fontsize=6, ncol=2)
+
+
+def _layer_figure(rows: pd.DataFrame, lines: tuple[tuple[float, str], ...] = ((INV_E, "1/e"),),
+                  **labels: str) -> plt.Figure:
+    """`_draw_layers` on a figure of its own."""
+    fig, ax = plt.subplots(figsize=(5.5, 4))
+    _draw_layers(ax, rows, lines)
+    ax.set(**labels)
     fig.tight_layout()
     return fig
 
@@ -72,11 +83,75 @@ def plot_teacher_overlap(frame: pd.DataFrame, quantity: str) -> plt.Figure:
                          title=f"teacher-student overlap of the {what}")
 
 
+SIZE_LINES = ((RANDOM_MEAN_SQUARE, "U(-1, 1): 1/3"), (COLLAPSE_THRESHOLD, "collapsed below 1/(3e)"))
+
+
 def plot_mean_square(frame: pd.DataFrame) -> plt.Figure:
-    """<S_l^2>(t) of every hidden layer from t = 0: below 1/e a layer has collapsed, and its q_l* < 1/e
-    whatever its dynamics."""
-    return _layer_figure(_rows(frame, "S2"), xlabel="t (MD time)", ylabel="<S_l^2>(t)",
-                         title="mean square of the spins (collapsed below 1/e)")
+    """<S_l^2>(t) of every hidden layer from t = 0, against the U(-1, 1) value 1/3 and the collapse line."""
+    return _layer_figure(_rows(frame, "S2"), SIZE_LINES, xlabel="t (MD time)", ylabel="<S_l^2>(t)",
+                         title="mean square of the spins")
+
+
+def plot_small_fields(frame: pd.DataFrame) -> plt.Figure:
+    """The share of local fields |h_l| < 0.1 of every hidden layer from t = 0."""
+    return _layer_figure(_rows(frame, "small_fields"), (), xlabel="t (MD time)", ylabel="share of |h_l| < 0.1",
+                         title="small local fields h_l = J_l S_(l-1)")
+
+
+def _mark_spawn(ax: plt.Axes, frame: pd.DataFrame) -> None:
+    """A vertical line at the replica spawn, labelled with its quench depth T_kin(t_w) / kT."""
+    quench = frame[(frame.quantity == "quench_depth") & (frame.layer == 0)]
+    for row in quench.itertuples():
+        ax.axvline(row.t_w, color="0.5", lw=0.8, ls="--", label=f"spawn, T_kin/kT = {row.mean:.3g}")
+
+
+def plot_cooling(frame: pd.DataFrame) -> plt.Figure:
+    """E/E0, the kinetic temperature against the bath's, and <S_l^2> on one time axis from t = 0:
+    whether the machine has cooled to kT, and what its spins' size did meanwhile."""
+    fig, (ax_e, ax_t, ax_s) = plt.subplots(1, 3, figsize=(14, 4), sharex=True)
+    energy = _rows(frame, "energy_ratio")
+    energy = energy[energy.layer == 0]
+    ax_e.loglog(energy.t, energy["mean"], color="k")
+    ax_e.set(xlabel="t (MD time)", ylabel="E(t)/E(0)", title="training energy")
+    for name, style in (("kinetic_temperature", dict(color="k", label="T_kin")),
+                        ("bath_temperature", dict(color="r", ls="--", label="bath kT"))):
+        rows = _rows(frame, name)
+        ax_t.plot(rows.t, rows["mean"], **style)
+    ax_t.set(xscale="log", yscale="log", xlabel="t (MD time)", ylabel="kT", title="kinetic against bath temperature")
+    _draw_layers(ax_s, _rows(frame, "S2"), SIZE_LINES)
+    ax_s.set(xlabel="t (MD time)", ylabel="<S_l^2>(t)", title="mean square of the spins")
+    for ax in (ax_e, ax_t, ax_s):
+        _mark_spawn(ax, frame)
+    ax_t.legend(fontsize=7)
+    fig.tight_layout()
+    return fig
+
+
+def plot_spin_histograms(counts: Tensor, time: float, small_fields: pd.DataFrame | None = None) -> plt.Figure:
+    """P(S_l) of every hidden layer at the end of the run from `counts` [L-1, bins] over [-1, 1],
+    each panel titled with the layer's share of small fields |h_l| < 0.1 (rows of that quantity)."""
+    n_layers, bins = counts.shape
+    columns = min(n_layers, 5)
+    rows = -(-n_layers // columns)
+    fig, axes = plt.subplots(rows, columns, figsize=(2.6 * columns, 2.2 * rows), squeeze=False, sharex=True)
+    edges = torch.linspace(-1, 1, bins + 1, dtype=torch.float64)
+    width = 2 / bins
+    for l, ax in enumerate(axes.flat, start=1):
+        if l > n_layers:
+            ax.axis("off")
+            continue
+        density = counts[l - 1] / (counts[l - 1].sum().clamp(min=1) * width)
+        ax.stairs(density.numpy(), edges.numpy(), fill=True, color="C0")
+        ax.axhline(0.5, color="r", lw=0.6, ls=":")  # U(-1, 1)
+        title = f"l = {l}"
+        if small_fields is not None and l in set(small_fields.layer):
+            share = float(small_fields.loc[small_fields.layer == l, "mean"].iloc[-1])
+            title += f", |h| < 0.1: {share:.0%}"
+        ax.set_title(title, fontsize=8)
+        ax.tick_params(labelsize=7)
+    fig.suptitle(f"P(S_l) at t = {time:g} (dotted: U(-1, 1))", fontsize=9)
+    fig.tight_layout()
+    return fig
 
 
 def plot_aging(frame: pd.DataFrame, quantity: str, layer: int = 0) -> plt.Figure:
@@ -95,7 +170,7 @@ def plot_aging(frame: pd.DataFrame, quantity: str, layer: int = 0) -> plt.Figure
 
 
 def _mark_collapsed(ax: plt.Axes, layers: pd.DataFrame) -> None:
-    """Shade the layers whose `phase` is "collapsed" (<S_l^2>(t*) below the collapse threshold)."""
+    """Shade the layers whose `phase` is "collapsed" (<S_l^2>(t*) below `COLLAPSE_THRESHOLD`)."""
     if "phase" not in layers:
         return
     for k, layer in enumerate(layers.layer[layers.phase == "collapsed"]):
@@ -103,8 +178,8 @@ def _mark_collapsed(ax: plt.Axes, layers: pd.DataFrame) -> None:
 
 
 def plot_q_profile(layers: pd.DataFrame) -> plt.Figure:
-    """q_l* (raw and self-normalised) against l with the 1/e line, <S_l^2>(t*), the test-time
-    overlaps (Fig. 3d), and the collapsed layers shaded."""
+    """q_l* (raw and self-normalised) against l with the 1/e line, <S_l^2>(t*) with the collapse line,
+    the test-time overlaps (Fig. 3d), and the collapsed layers shaded (`analysis.phases`)."""
     fig, ax = plt.subplots(figsize=(5, 4))
     _mark_collapsed(ax, layers)
     ax.errorbar(layers.layer, layers.q_star, yerr=layers.q_star_sem.fillna(0), marker="o", label="q_l* (training)")
@@ -114,8 +189,9 @@ def plot_q_profile(layers: pd.DataFrame) -> plt.Figure:
                                  ("q_test_star", dict(marker="s"), "test-time representations")):
         if column in layers and layers[column].notna().any():
             ax.errorbar(layers.layer, layers[column], yerr=layers[f"{column}_sem"].fillna(0), label=label, **style)
-    ax.axhline(INV_E, color="r", ls="--", lw=0.8, label="1/e")
-    ax.set(xlabel="layer l", ylabel="value at t*", title="liquid (q_l* < 1/e), solid and collapsed layers")
+    ax.axhline(INV_E, color="r", ls="--", lw=0.8, label="1/e (liquid below, self-normalised)")
+    ax.axhline(COLLAPSE_THRESHOLD, color="0.4", ls="-.", lw=0.8, label="1/(3e) (collapsed below, <S_l^2>)")
+    ax.set(xlabel="layer l", ylabel="value at t*", title="liquid, solid and collapsed layers")
     ax.legend(fontsize=7)
     fig.tight_layout()
     return fig

@@ -1,8 +1,10 @@
 """Correlation functions of Appendix E as plain functions on torch tensors.
 
 Layout: R = N_s * N_r replicas, replica-major by sample (replica a belongs to sample
-a // N_r, see `sample_of_replica`). A layer's spins are [R, M, N], its weights [R, N_l, N_{l-1}];
-every function below takes one layer (any trailing shape) unless it says otherwise.
+a // N_r, see `sample_of_replica`). A layer's spins are [R, N, M], its weights [R, N_l, N_{l-1}];
+every function below takes one layer (any trailing shape) unless it says otherwise. Next to the
+correlations: the machine's local fields (`local_fields`), the share of small values
+(`small_share`) and a histogram of values (`value_histogram`, P(S_l)).
 
 The definitions are the paper's, without self-normalisation: every correlation is a plain
 mean of products over the D non-replica elements, (1/D) sum_k x_k y_k, so c_l(0, t_w) is the
@@ -21,6 +23,8 @@ from collections.abc import Sequence
 
 import torch
 from torch import Tensor
+
+from tdlm_lightning.physics.state import TdlmState
 
 # Elements per partial matrix product in `overlap_matrix`: each block is summed in the input
 # dtype by the BLAS (relative rounding ~ eps * sqrt(block) ~ 4e-6 in float32), and the blocks
@@ -81,6 +85,34 @@ def mean_square(x: Tensor) -> Tensor:
     |q_l^{ab}| <= sqrt(q_l^{aa} q_l^{bb}); this is what tells a collapsed layer from a liquid one.
     """
     return auto_correlation(x, x)
+
+
+def local_fields(state: TdlmState, images: Tensor) -> list[Tensor]:
+    """The machine's local fields h_l = J_l S_{l-1} of the hidden layers l = 1..L-1 on the training
+    images (S_0 = images [M, N_0]), each [R, N, M]: the argument of tanh that S_l is asked to follow.
+
+    Where |h_l| is small, tanh is linear and S_l ~ h_l: a layer with many small fields is one whose
+    spins are small because their inputs are, and one a sign network cannot binarise.
+    """
+    spins = [images.T.expand(state.J_in.shape[0], -1, -1), *state.spin_layers()]
+    return [torch.bmm(J, x) for J, x in zip(state.weight_layers()[:-1], spins[:-1])]
+
+
+def small_share(x: Tensor, cut: float) -> Tensor:
+    """Per-replica share of the non-replica elements with |x| < cut, [R] (in x's dtype)."""
+    if x.dim() < 2:
+        raise ValueError(f"x must be [R, ...] with at least one non-replica dimension, got {tuple(x.shape)}")
+    if not cut > 0:
+        raise ValueError(f"cut must be > 0, got {cut}")
+    return (x.abs() < cut).reshape(x.shape[0], -1).to(x.dtype).mean(dim=1)
+
+
+def value_histogram(x: Tensor, bins: int, low: float = -1.0, high: float = 1.0) -> Tensor:
+    """Counts of every element of x in `bins` equal bins over [low, high], [bins] float64 (P(S_l)
+    once divided by the total and the bin width); values outside are not counted."""
+    if bins < 1 or not high > low:
+        raise ValueError(f"need bins >= 1 and high > low, got bins={bins}, [{low}, {high}]")
+    return torch.histc(x.detach().double().flatten(), bins=bins, min=low, max=high)
 
 
 def overlap_matrix(x: Tensor) -> Tensor:

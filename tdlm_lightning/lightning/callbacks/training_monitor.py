@@ -1,4 +1,5 @@
-"""Energies, kinetic temperature, accuracies and the spins' mean square on a log-spaced clock from t = 0."""
+"""Energies, kinetic temperature, accuracies, the spins' mean square and the share of small local
+fields on a log-spaced clock from t = 0."""
 
 from __future__ import annotations
 
@@ -8,13 +9,17 @@ import torch
 from tdlm_lightning.lightning.callbacks.clocked import ClockedObserver
 from tdlm_lightning.lightning.callbacks.recorder import RunRecorder
 from tdlm_lightning.md.clock import EventClock, log_spaced_steps
-from tdlm_lightning.physics.observables import global_average, mean_square
+from tdlm_lightning.physics.observables import global_average, local_fields, mean_square, small_share
+
+SMALL_FIELD = 0.1
+"""|h| below it counts as a small local field (quantity "small_fields")."""
 
 
 class TrainingMonitor(ClockedObserver):
     """Measures E_l(t), E_l(t)/E_l(0) (per layer and total), T_kin beside the bath's kT (the
-    temperature schedule's), A(t) of both test networks and the mean square <S_l^2>(t) of every
-    hidden layer (quantity "S2", layer 0 = mean over layers).
+    temperature schedule's), A(t) of both test networks, the mean square <S_l^2>(t) of every
+    hidden layer (quantity "S2", layer 0 = mean over layers) and the share of its local fields
+    h_l = J_l S_{l-1} with |h_l| < `SMALL_FIELD` (quantity "small_fields", layer 0 = mean).
 
     Measurement steps: 0, then `points_per_decade` log-spaced steps per decade, and the final
     step. Energies come from the forces already computed for the next MD step (no extra cost).
@@ -55,7 +60,10 @@ class TrainingMonitor(ClockedObserver):
             for activation, acc in machine.accuracies(split).items():
                 name = f"{split}_accuracy_{activation}"
                 rec.record_replicas(machine, name, acc.unsqueeze(1), [0], {0: f"accuracy/{split}_{activation}"})
-        squares = [mean_square(s) for s in machine.state.spin_layers()]  # hidden layers 1..L-1
-        hidden = list(range(depth))  # 0 = mean over the hidden layers
-        rec.record_replicas(machine, "S2", torch.stack([global_average(squares), *squares], dim=1), hidden,
-                            {l: f"S2/{'global' if l == 0 else f'l{l:02d}'}" for l in hidden})
+        hidden = list(range(depth))  # 0 = mean over the hidden layers 1..L-1
+        state = machine.state
+        for quantity, per_layer in (("S2", [mean_square(s) for s in state.spin_layers()]),
+                                    ("small_fields", [small_share(h, SMALL_FIELD)
+                                                      for h in local_fields(state, machine.images)])):
+            rec.record_replicas(machine, quantity, torch.stack([global_average(per_layer), *per_layer], dim=1),
+                                hidden, {l: f"{quantity}/{'global' if l == 0 else f'l{l:02d}'}" for l in hidden})
