@@ -339,19 +339,25 @@ def test_inherited_replicas_start_with_their_samples_velocities_and_part_by_thei
         assert (not torch.equal(S[:, 0::2], S[:, 1::2])) == part
 
 
-def test_an_inheriting_run_keeps_the_temperature_that_a_maxwell_spawn_quenches(tiny_config, tmp_path):
-    """replicas.velocities reaches the spawn: right after it, the kinetic temperature is the machine's
-    own with `inherit` and about kT with `maxwell` (fresh velocities for 6 x ~600 degrees of freedom)."""
+def test_an_inheriting_run_from_the_spawn_checkpoint_keeps_the_temperature_a_maxwell_spawn_quenches(
+        tiny_config, tmp_path):
+    """replicas.velocities reaches the spawn, and the `inherit` control starts from the `maxwell`
+    run's before_t_w.ckpt (the workflow of spawn_after_cooling_cpu): the same quench depth is
+    recorded, and right after the spawn the kinetic temperature is the machine's own with
+    `inherit` and about kT with `maxwell`: fresh velocities for 6 x 3,416 degrees of freedom give
+    T_kin / kT = 1 within sqrt(2 / 20496) ~ 0.01; the tolerance 0.2 leaves room for the one step
+    of forces between the spawn and the measurement."""
+    runs = {"maxwell": [], "inherit": ["ckpt_path=" + str(tmp_path / "maxwell" / "checkpoints" / "before_t_w.ckpt")]}
     kinetic = {}
-    for velocities in ("maxwell", "inherit"):
+    for velocities, extra in runs.items():
         cfg = tiny_config("replicas.n_replicas=3", "replicas.t_w=0.5", "t_max=0.51", "dynamics.temperature=1e-4",
-                          f"replicas.velocities={velocities}")
+                          f"replicas.velocities={velocities}", *extra)
         execute(build_run(cfg, tmp_path / velocities))
         frame = pd.read_csv(tmp_path / velocities / "metrics.csv")
         depth = frame[(frame.quantity == "quench_depth") & (frame.layer == 0)]["mean"].item()
         after = frame[frame.quantity == "kinetic_temperature"].sort_values("step")["mean"].iloc[-1] / 1e-4
         kinetic[velocities] = depth, after
-    assert kinetic["maxwell"][0] == pytest.approx(kinetic["inherit"][0], rel=1e-12)  # the same run up to t_w
+    assert kinetic["maxwell"][0] == pytest.approx(kinetic["inherit"][0], rel=1e-12)  # the same state at t_w
     assert kinetic["maxwell"][0] > 10  # hot before the spawn: a deep quench
     assert kinetic["maxwell"][1] == pytest.approx(1.0, abs=0.2)
     assert kinetic["inherit"][1] == pytest.approx(kinetic["inherit"][0], rel=0.2)
