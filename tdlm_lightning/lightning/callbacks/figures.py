@@ -1,4 +1,4 @@
-"""End-of-run figures, as PNG files in the run directory and on TensorBoard."""
+"""End-of-run figures, as PNG files in the run directory (written atomically) and on TensorBoard."""
 
 from __future__ import annotations
 
@@ -7,6 +7,7 @@ import matplotlib.pyplot as plt
 import torch
 
 from tdlm_lightning.analysis.run_summary import layer_profile
+from tdlm_lightning.io.atomic import atomic_write
 from tdlm_lightning.lightning.callbacks.recorder import RunRecorder
 from tdlm_lightning.io.plots import (plot_aging, plot_cooling, plot_layer_curves, plot_mean_square, plot_q_profile,
                                      plot_small_fields, plot_spin_histograms, plot_teacher_overlap, plot_training)
@@ -66,7 +67,7 @@ class RunFigures(L.Callback):
         small = frame[(frame.quantity == "small_fields") & (frame.step == pl_module.md_step)]
         figures = {**self.figures(), "spin_histograms": plot_spin_histograms(histograms, pl_module.time, small)}
         for name, fig in figures.items():
-            fig.savefig(folder / f"{name}.png", dpi=110)
+            atomic_write(folder / f"{name}.png", lambda f, fig=fig: fig.savefig(f, format="png", dpi=110))
             for logger in trainer.loggers:
                 experiment = getattr(logger, "experiment", None)
                 if hasattr(experiment, "add_figure"):
