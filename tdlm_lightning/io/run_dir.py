@@ -9,7 +9,9 @@
     figures/                     end-of-run PNG figures
     tensorboard/                 TensorBoard event files
     checkpoints/last.ckpt        the latest full checkpoint (resume with ckpt_path=last)
+    checkpoints/previous.ckpt    the one before it (ckpt_path=last falls back to it if last.ckpt is damaged)
     checkpoints/before_t_w.ckpt  the state just before the replica spawn
+    run.lock                     held by the process writing the run (`tdlm_lightning.io.run_lock`)
     .hydra/                      Hydra's composed config and the job's overrides
 """
 
@@ -28,7 +30,9 @@ FIGURES = "figures"
 TENSORBOARD = "tensorboard"
 CHECKPOINTS = "checkpoints"
 LAST_CHECKPOINT = "last.ckpt"
+PREVIOUS_CHECKPOINT = "previous.ckpt"
 BEFORE_SPAWN_CHECKPOINT = "before_t_w.ckpt"
+RUN_LOCK = "run.lock"
 HYDRA_OVERRIDES = Path(".hydra") / "overrides.yaml"
 HYDRA_CONFIG = Path(".hydra") / "config.yaml"
 
@@ -81,6 +85,14 @@ class RunDir:
     @property
     def last_checkpoint(self) -> Path:
         return self.checkpoints / LAST_CHECKPOINT
+
+    @property
+    def previous_checkpoint(self) -> Path:
+        return self.checkpoints / PREVIOUS_CHECKPOINT
+
+    @property
+    def lock(self) -> Path:
+        return self.root / RUN_LOCK
 
     @property
     def before_spawn_checkpoint(self) -> Path:

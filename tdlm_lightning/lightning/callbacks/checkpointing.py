@@ -5,7 +5,10 @@ layout), the optimizer's state (velocities and its generator), every callback's 
 table, the measurement clocks, the t_w snapshots, the overlap matrices) and the loops. The
 integration uses no other random numbers, so resuming from it continues the same trajectory
 bit for bit. It is written to a temporary file, fsynced and renamed over `last.ckpt`, so a kill
-at any instant leaves the previous checkpoint readable. A run shared by several processes
+at any instant leaves the previous checkpoint readable; the one it replaces stays as
+`previous.ckpt`, the way back should `last.ckpt` be damaged later (`io.checkpoint_file`). Each
+checkpoint records its format (`io.checkpoint_file.FORMAT`), so another version's is named as
+such. A run shared by several processes
 (`trainer.devices`) has one checkpoint of the whole run, gathered from every rank and written
 by rank 0 (`lightning.strategy`), which resumes with the same trainer.devices only; a signal to
 any of its processes stops them all at the end of the integration chunk.
@@ -22,7 +25,8 @@ import lightning as L
 import torch
 
 from tdlm_lightning.io.atomic import atomic_write
-from tdlm_lightning.io.run_dir import LAST_CHECKPOINT, RunDir
+from tdlm_lightning.io.checkpoint_file import FORMAT, FORMAT_KEY
+from tdlm_lightning.io.run_dir import LAST_CHECKPOINT, PREVIOUS_CHECKPOINT, RunDir
 from tdlm_lightning.lightning.sharding import DEVICES_KEY, check_devices, world
 
 log = logging.getLogger(__name__)
@@ -85,14 +89,17 @@ class MdCheckpoint(L.Callback):
 
     def on_save_checkpoint(self, trainer: L.Trainer, pl_module: L.LightningModule, checkpoint: dict[str, Any]) -> None:
         checkpoint[DEVICES_KEY] = trainer.world_size
+        checkpoint[FORMAT_KEY] = FORMAT
 
     def on_load_checkpoint(self, trainer: L.Trainer, pl_module: L.LightningModule, checkpoint: dict[str, Any]) -> None:
         check_devices(checkpoint, trainer.world_size)
 
     def save(self, trainer: L.Trainer, name: str = LAST_CHECKPOINT) -> None:
-        """Write the full checkpoint atomically to checkpoints/<name>; every rank takes part in
-        making it (the whole run's state is gathered), rank 0 alone writes it."""
+        """Write the full checkpoint atomically to checkpoints/<name> (`last.ckpt` keeps the one it
+        replaces as `previous.ckpt`); every rank takes part in making it (the whole run's state is
+        gathered), rank 0 alone writes it."""
         checkpoint = trainer._checkpoint_connector.dump_checkpoint(weights_only=False)
         if not trainer.is_global_zero:
             return
-        atomic_write(self.path.with_name(name), lambda f: torch.save(checkpoint, f))
+        keep = self.path.with_name(PREVIOUS_CHECKPOINT) if name == LAST_CHECKPOINT else None
+        atomic_write(self.path.with_name(name), lambda f: torch.save(checkpoint, f), keep=keep)
