@@ -1,4 +1,10 @@
-"""Train a thermal deep learning machine: `python train.py [-m] key=value ...` (see README)."""
+"""Train a thermal deep learning machine: `python train.py [-m] key=value ...` (see README).
+
+A single run that cannot start or go on says why in one line and exits non-zero: a bad config
+key, a checkpoint that cannot be resumed, a run directory another process is writing, an output
+that cannot be written (the disk full, say); SIGTERM/SIGUSR1 save a checkpoint and exit with the
+command that resumes. In a sweep (`-m`) the error goes to Hydra, and the other jobs go on.
+"""
 
 from __future__ import annotations
 
@@ -11,21 +17,35 @@ from hydra.types import RunMode
 from omegaconf import DictConfig
 
 from tdlm_lightning.config import ConfigError, check_override_keys
+from tdlm_lightning.io.atomic import OutputError
+from tdlm_lightning.io.checkpoint_file import CheckpointError
+from tdlm_lightning.io.run_lock import RunDirBusy
+from tdlm_lightning.lightning.callbacks.checkpointing import RunInterrupted
 from tdlm_lightning.run import build_run, execute
 
 CONF = Path(__file__).resolve().parent / "conf"
+NAMED = (ConfigError, CheckpointError, RunDirBusy, OutputError, RunInterrupted)
+
+
+def one_line(error: BaseException, run_dir: str) -> str:
+    """The message a single run exits with."""
+    if isinstance(error, RunInterrupted):
+        return f"interrupted: {error}"
+    if isinstance(error, OutputError):
+        return f"error: {error}; once it can be written, resume with ckpt_path=last hydra.run.dir={run_dir}"
+    return f"error: {error}"
 
 
 @hydra.main(config_path="conf", config_name="config", version_base="1.3")
 def main(cfg: DictConfig) -> dict:
     hydra_cfg = HydraConfig.get()
+    run_dir = hydra_cfg.runtime.output_dir
     try:
-        run = build_run(cfg, hydra_cfg.runtime.output_dir)
-    except ConfigError as error:
+        return execute(build_run(cfg, run_dir))
+    except NAMED as error:
         if hydra_cfg.mode == RunMode.RUN:  # one run: the message alone; in a sweep the other jobs go on
-            sys.exit(f"error: {error}")
+            sys.exit(one_line(error, run_dir))
         raise
-    return execute(run)
 
 
 if __name__ == "__main__":

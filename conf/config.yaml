@@ -33,6 +33,9 @@ replicas:
 hydra:
   run:
     dir: outputs/${now:%Y-%m-%d}/${now:%H-%M-%S-%f}
+  callbacks:
+    run_dir_lock:  # one process per run directory, locked before Hydra writes into it
+      _target_: tdlm_lightning.run.LockRunDir
   sweep:
     dir: multirun/${now:%Y-%m-%d}/${now:%H-%M-%S-%f}
     subdir: ${hydra.job.num}-${hydra.job.override_dirname}

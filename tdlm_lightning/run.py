@@ -1,10 +1,17 @@
-"""Turn a composed config into a datamodule, a machine, callbacks and a Trainer, and run it."""
+"""Turn a composed config into a datamodule, a machine, callbacks and a Trainer, and run it.
+
+Before any compute a run holds its run directory's lock (`io.run_lock`), deletes what killed
+writers left there, and reads the checkpoint it resumes (`io.checkpoint_file`), refusing with
+one named error a damaged one, a foreign one or one of other settings; nothing is written into
+the run directory before all of that has passed.
+"""
 
 from __future__ import annotations
 
 import json
 import logging
 import os
+import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -12,6 +19,7 @@ from typing import Any
 
 import lightning as L
 import torch
+from hydra.experimental.callback import Callback as HydraCallback
 from lightning.pytorch.loggers import TensorBoardLogger
 from lightning.pytorch.utilities import rank_zero_only
 from omegaconf import DictConfig, OmegaConf
@@ -20,8 +28,10 @@ from tdlm_lightning.analysis.run_summary import summarize_run
 from tdlm_lightning.config import ConfigError, RunSteps, resolve_storage_ratio, validate
 from tdlm_lightning.data import TdlmDataModule
 from tdlm_lightning.data_scenarios import datamodule_for, resolve_boundary_widths
-from tdlm_lightning.io.atomic import atomic_write_text
+from tdlm_lightning.io.atomic import atomic_write_text, remove_leftovers
+from tdlm_lightning.io.checkpoint_file import CheckpointError, read_checkpoint, resume_point, ways_back
 from tdlm_lightning.io.run_dir import TENSORBOARD, RunDir
+from tdlm_lightning.io.run_lock import RunDirBusy, RunDirLock
 from tdlm_lightning.lightning.callbacks.checkpointing import MdCheckpoint, RunInterrupted
 from tdlm_lightning.lightning.callbacks.correlations import CorrelationMonitor
 from tdlm_lightning.lightning.callbacks.figures import RunFigures
@@ -34,6 +44,7 @@ from tdlm_lightning.lightning.callbacks.training_monitor import TrainingMonitor
 from tdlm_lightning.lightning.cuda_graph import GraphedSteps
 from tdlm_lightning.lightning.hparams import log_run_hparams
 from tdlm_lightning.lightning.machine import DTYPES, ThermalMachine
+from tdlm_lightning.lightning.sharding import check_devices
 from tdlm_lightning.lightning.strategy import ReplicaShards
 
 log = logging.getLogger(__name__)
@@ -52,6 +63,7 @@ class Run:
     trainer: L.Trainer
     ckpt_path: Path | None
     steps: RunSteps
+    lock: RunDirLock | None = None  # the run directory's, held until `execute` ends (rank 0)
 
 
 @dataclass(frozen=True)
@@ -120,20 +132,68 @@ def observers(cfg: DictConfig, steps: RunSteps, recorder: RunRecorder, checkpoin
     return callbacks
 
 
-def resolve_checkpoint(ckpt_path: str | None, run_dir: Path) -> Path | None:
-    """None (fresh run), 'last' (this run dir's last.ckpt if there is one) or an existing file."""
+def resolve_checkpoint(ckpt_path: str | None, run_dir: Path) -> tuple[Path, dict[str, Any]] | None:
+    """None (a fresh run), or the checkpoint to resume and its content: 'last' is this run dir's
+    last.ckpt (or the one before it, `io.checkpoint_file.resume_point`; None where there is none
+    yet), anything else an existing file; CheckpointError naming a file that cannot be resumed."""
     if ckpt_path is None:
         return None
     if ckpt_path == "last":
-        path = RunDir(run_dir).last_checkpoint
-        if not path.exists():
-            log.info("ckpt_path=last: no checkpoint at %s yet, starting from t = 0", path)
-            return None
-        return path
+        found = resume_point(RunDir(run_dir))
+        if found is None:
+            log.info("ckpt_path=last: no checkpoint in %s yet, starting from t = 0", RunDir(run_dir).checkpoints)
+        return found
     path = Path(ckpt_path)
     if not path.is_file():
         raise ConfigError("ckpt_path", f"no checkpoint file at {path}")
-    return path
+    try:
+        return path, read_checkpoint(path)
+    except CheckpointError as error:
+        if not error.damaged:
+            raise
+        raise CheckpointError(path, error.problem, ways_back(path.parent, besides=path)) from None
+
+
+def check_resumable(path: Path, checkpoint: dict[str, Any], machine: ThermalMachine, devices: int) -> None:
+    """Refuse, before any compute, a checkpoint of other settings or another trainer.devices."""
+    try:
+        machine.check_settings(checkpoint)
+        check_devices(checkpoint, devices)
+    except ValueError as error:
+        raise CheckpointError(path, str(error), "give the overrides it was made with (its run's "
+                                                ".hydra/overrides.yaml), or start afresh in another hydra.run.dir",
+                              damaged=False) from None
+
+
+def hold_run_dir(run_dir: Path) -> RunDirLock | None:
+    """The run directory's lock, for the process that writes the run (rank 0 of a shared run), with
+    the temporary files of killed writers deleted; RunDirBusy where a live process holds it."""
+    if rank_zero_only.rank != 0:
+        return None
+    lock = RunDirLock.acquire(run_dir)
+    files = RunDir(run_dir)
+    for folder in (files.root, files.checkpoints, files.figures):
+        for leftover in remove_leftovers(folder):
+            log.info("deleted %s, left by a writer that was stopped", leftover)
+    return lock
+
+
+class LockRunDir(HydraCallback):
+    """Hydra's hook that takes a single run's lock before Hydra writes into its directory (.hydra/,
+    the job log), so that a second process into that directory changes nothing there."""
+
+    def __init__(self) -> None:
+        self.lock: RunDirLock | None = None
+
+    def on_run_start(self, config: DictConfig, **kwargs: Any) -> None:
+        try:
+            self.lock = hold_run_dir(Path(os.path.abspath(str(config.hydra.run.dir))))
+        except RunDirBusy as error:
+            sys.exit(f"error: {error}")
+
+    def on_run_end(self, config: DictConfig, **kwargs: Any) -> None:
+        if self.lock is not None:
+            self.lock.release()
 
 
 def build_run(cfg: DictConfig, run_dir: str | Path) -> Run:
@@ -141,7 +201,18 @@ def build_run(cfg: DictConfig, run_dir: str | Path) -> Run:
     prepared = prepare_config(cfg)
     check_accelerator(cfg)
     run_dir = Path(run_dir)
-    ckpt_path = resolve_checkpoint(cfg.ckpt_path, run_dir)
+    lock = hold_run_dir(run_dir)
+    try:
+        return _build(cfg, run_dir, prepared, lock)
+    except BaseException:
+        if lock is not None:
+            lock.release()
+        raise
+
+
+def _build(cfg: DictConfig, run_dir: Path, prepared: PreparedConfig, lock: RunDirLock | None) -> Run:
+    """`build_run` once the run directory is held."""
+    resume = resolve_checkpoint(cfg.ckpt_path, run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
     L.seed_everything(cfg.seed, workers=True, verbose=False)
     d, m, dyn, rep = cfg.data, cfg.machine, cfg.dynamics, cfg.replicas
@@ -153,6 +224,8 @@ def build_run(cfg: DictConfig, run_dir: str | Path) -> Run:
         scheme=dyn.scheme, init_velocity=dyn.init_velocity, forces=m.forces, t_max=cfg.t_max, dtype=m.dtype,
         seed=cfg.seed, backend=m.backend, schedule=None if protocol.constant else protocol.as_dict(),
     )
+    if resume is not None:
+        check_resumable(*resume, machine, cfg.trainer.devices)
     if cfg.trainer.cuda_graph_steps:
         machine.graphed_steps = GraphedSteps(cfg.trainer.cuda_graph_steps)
     recorder = RunRecorder(run_dir)
@@ -178,11 +251,22 @@ def build_run(cfg: DictConfig, run_dir: str | Path) -> Run:
             "alpha": d.n_train / m.width, "n_steps": machine.total_steps}
     if rank_zero_only.rank == 0:  # of the processes sharing a run (trainer.devices), rank 0 alone writes
         atomic_write_text(RunDir(run_dir).run_info, json.dumps(info, indent=2))
-    return Run(cfg, run_dir, datamodule, machine, recorder, checkpoint, trainer, ckpt_path, prepared.steps)
+    return Run(cfg, run_dir, datamodule, machine, recorder, checkpoint, trainer, None if resume is None else resume[0],
+               prepared.steps, lock)
 
 
 def execute(run: Run) -> dict[str, Any]:
-    """Integrate to t_max; returns the final summary (also written to run.json)."""
+    """Integrate to t_max; returns the final summary (also written to run.json). The run directory's
+    lock is given up at the end, whatever happens."""
+    try:
+        return _execute(run)
+    finally:
+        if run.lock is not None:
+            run.lock.release()
+
+
+def _execute(run: Run) -> dict[str, Any]:
+    """`execute` itself."""
     started = time.perf_counter()
     if run.ckpt_path is not None:
         log.info("resuming from %s", run.ckpt_path)
