@@ -3,8 +3,10 @@
 Reads only what the runs wrote (run.json, metrics.csv, layers.csv, relaxation.csv, overlaps.npz,
 .hydra/overrides.yaml) and never re-runs anything. Every figure is saved as PNG and PDF with the
 CSV table behind it, and `index.md` lists what was made from which runs and what was skipped
-and why. Which figures the data supports follows from the one config value the sweep varies
-among ln alpha, L, T and t_w (a grid over two of them gets the per-run figures only).
+and why. A run with a damaged or truncated file (`analysis.inputs`) is skipped, the file named
+in one line, and the others are analysed. Which figures the data supports follows from the one
+config value the sweep varies among ln alpha, L, T and t_w (a grid over two of them gets the
+per-run figures only).
 """
 
 from __future__ import annotations
@@ -21,7 +23,7 @@ from tdlm_lightning.analysis import collapse
 from tdlm_lightning.analysis import sweep_plots as sp
 from tdlm_lightning.analysis.protocols import plot_protocols, protocol_table
 from tdlm_lightning.analysis.run_summary import LAYER_COLUMNS
-from tdlm_lightning.analysis.sweep import FINISHED, gather, load_overlaps, load_sweep
+from tdlm_lightning.analysis.sweep import DAMAGED, FINISHED, gather, load_overlaps, load_sweep
 from tdlm_lightning.io.run_dir import LAYERS, METRICS, RELAXATION
 
 SERIES_KEYS = ("ln_alpha", "L", "T", "t_w")
@@ -66,6 +68,8 @@ def analyze(sweep_dir: str | Path, out: str | Path | None = None) -> Path:
     print(f"[tdlm-analyze] {sweep_dir}: {len(runs)} runs {counts}", flush=True)
     runs.to_csv(out / "runs.csv", index=False)
     report = Report(out)
+    for row in runs[runs.status == DAMAGED].itertuples(index=False):
+        report.skip(f"{row.id} (`{row.run}`)", f"damaged input, {row.damage}")
     finished = runs[runs.status == FINISHED]
     if finished.empty:
         report.skip("all figures", "no finished run")
@@ -198,11 +202,11 @@ def _index(sweep_dir: Path, runs: pd.DataFrame, report: Report) -> str:
     cols = ["id", "status", "data", "ln_alpha", "M", "N", "L", "T", "t_w", "test_accuracy_sign_final", "xi_s", "run"]
     lines = [f"# Analysis of `{sweep_dir}`", "", f"{len(runs)} runs; table: [runs.csv](runs.csv).", "",
              "| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
-    for row in runs[cols].itertuples(index=False):
+    for row in runs.reindex(columns=cols).itertuples(index=False):  # a damaged run has its name and status only
         cells = [f"{v:.4g}" if isinstance(v, float) else f"`{v}`" if c == "run" else str(v)
                  for c, v in zip(cols, row)]
         lines.append("| " + " | ".join(cells) + " |")
-    not_done = runs[runs.status != FINISHED]
+    not_done = runs[~runs.status.isin([FINISHED, DAMAGED])]
     if not not_done.empty:
         lines += ["", "Left out (not finished): " + ", ".join(f"{i} ({s})" for i, s in zip(not_done.id, not_done.status))]
     lines += ["", "## Made", ""]

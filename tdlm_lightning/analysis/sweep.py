@@ -7,6 +7,7 @@ first MD step, with a "summary" once the run is finished) or Hydra's `.hydra/ove
     unfinished   run.json without summary: still running, killed or crashed during training
     not_started  no run.json: the job failed before training (e.g. an invalid config value)
                  or has not started yet
+    damaged      one of its files is damaged or cut short (`analysis.inputs`); `damage` names it
 Nothing is recomputed here: the values come from run.json and the run's CSV files.
 """
 
@@ -23,9 +24,10 @@ import numpy as np
 import pandas as pd
 import yaml
 
+from tdlm_lightning.analysis.inputs import damage
 from tdlm_lightning.io.run_dir import HYDRA_OVERRIDES, RUN_INFO, RunDir
 
-FINISHED, UNFINISHED, NOT_STARTED = "finished", "unfinished", "not_started"
+FINISHED, UNFINISHED, NOT_STARTED, DAMAGED = "finished", "unfinished", "not_started", "damaged"
 
 # Summary entries copied into the run table (absent ones become NaN).
 SUMMARY_KEYS = ("energy_ratio_final", "test_accuracy_sign_final", "test_accuracy_sign_final_sem",
@@ -110,7 +112,12 @@ def load_sweep(sweep_dir: str | os.PathLike) -> pd.DataFrame:
     runs = find_runs(root)
     if not runs:
         raise ValueError(f"sweep_dir {str(root)!r} holds no run (no {RUN_INFO} or {HYDRA_OVERRIDES} below it)")
-    return pd.DataFrame([_read_run(p, root) for p in runs])
+    rows = []
+    for p in runs:
+        problem = damage(p)  # a damaged file is named; the run's status says so and the others go on
+        rows.append(_read_run(p, root) if problem is None else
+                    {"run": str(p.relative_to(root)) if p != root else ".", "status": DAMAGED, "damage": problem})
+    return pd.DataFrame(rows)
 
 
 def gather(sweep_dir: str | os.PathLike, runs: pd.DataFrame, filename: str) -> pd.DataFrame:
