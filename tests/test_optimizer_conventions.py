@@ -137,7 +137,7 @@ def test_foreach_forloop_and_fused_steps_agree_bit_for_bit(config, dtype):
         assert stream == reference[0] and same(params, reference[1]) and same(vs, reference[2])
 
 
-@pytest.mark.parametrize("config", CONFIGS[:3], ids=IDS[:3])
+@pytest.mark.parametrize("config", CONFIGS, ids=IDS)
 def test_an_empty_group_is_kept_and_its_step_does_nothing(config):
     empty = LangevinOptimizer([{"params": []}], dt=0.05, temperature=0.3, friction=1.0, **config)
     empty.step()
@@ -155,8 +155,9 @@ def test_an_empty_group_is_kept_and_its_step_does_nothing(config):
     assert grown.noise_stream == config["noise"] and set(grown.state) == set(p3[:2])
 
 
-def test_each_hook_runs_in_its_place_and_sees_the_generator_and_stream():
-    optimizer, params = make(CONFIGS[0], torch.float64)
+@pytest.mark.parametrize("config", CONFIGS, ids=IDS)
+def test_each_hook_runs_in_its_place_and_sees_the_generator_and_stream(config):
+    optimizer, params = make(config, torch.float64)
     seen: list[str] = []
     optimizer.register_step_pre_hook(lambda opt, args, kwargs: seen.append("step pre"))
     optimizer.register_step_post_hook(lambda opt, args, kwargs: seen.append("step post"))
@@ -169,7 +170,7 @@ def test_each_hook_runs_in_its_place_and_sees_the_generator_and_stream():
                     "post ['generator', 'noise_stream', 'param_groups', 'state']"]
     assert set(saved) == {"generator", "noise_stream", "param_groups", "state"}
 
-    fresh, _ = make(CONFIGS[0], torch.float64, seed=3)
+    fresh, _ = make(config, torch.float64, seed=3)
     restored: list[bool] = []
     fresh.register_load_state_dict_pre_hook(lambda opt, sd: restored.append("generator" in sd and "noise_stream" in sd))
     fresh.register_load_state_dict_post_hook(
@@ -179,9 +180,9 @@ def test_each_hook_runs_in_its_place_and_sees_the_generator_and_stream():
     assert restored == [True, True]  # the pre-hook sees the entries, the post-hook the restored stream
 
 
-def test_a_state_made_on_the_meta_device_continues_as_one_made_on_the_cpu():
+@pytest.mark.parametrize("config", CONFIGS, ids=IDS)
+def test_a_state_made_on_the_meta_device_continues_as_one_made_on_the_cpu(config):
     """Deferred initialisation: build on meta, swap in real tensors, then the first step makes the state."""
-    config = CONFIGS[0]
     reference, real = make(config, torch.float64)
     torch.manual_seed(0)
     values = [torch.rand(p.shape, dtype=torch.float64) * 1.8 - 0.9 for p in real]  # the draws `make` takes
