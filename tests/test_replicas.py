@@ -38,7 +38,8 @@ def spawned_run(tmp_path_factory):
             if machine.md_step == self.t_w_step and machine.n_replicas == 1:
                 optimizer = trainer.optimizers[0]
                 optimizer_before = (optimizer, [id(p) for p in machine.parameters()],
-                                    float(optimizer.kinetic_temperature()), optimizer.state[machine.S]["velocity"].clone())
+                                    float(optimizer.kinetic_temperature()),
+                                    optimizer.state[machine.S]["velocity"].clone())
             super()._maybe_spawn(trainer, machine)
 
     callbacks = run.trainer.callbacks
