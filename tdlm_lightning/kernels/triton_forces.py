@@ -26,8 +26,8 @@ import triton.language as tl
 from torch import Tensor
 from torch.library import triton_op, wrap_triton
 
-from tdlm_lightning.kernels.triton_step import (INTERPRETED, _block_normals, _drift, _fma, _stream_words,
-                                                _thermostat, check_stream, step_constexprs)
+from tdlm_lightning.kernels.triton_step import (INTERPRETED, _block_normals, _stream_words, _update, check_stream,
+                                                step_constexprs)
 
 __all__ = ["MAX_WIDTH", "TILES", "TILE_BLOCKS", "compile_variants", "layer_forces_", "layer_forces_step_",
            "layer_norms_", "padded_width", "tile"]
@@ -94,29 +94,6 @@ def _tile_noise(row0, rows, blk, M, stream_ptr, NP: tl.constexpr, BM: tl.constex
     return tl.reshape(tl.join(tl.join(z0, z2), tl.join(z1, z3)), [NP, BM])  # z0 z1 z2 z3 of each block in a row
 
 
-@triton.jit
-def _update_spins(x, g, v_ptr, s_ptr, offsets, inside, z, coef_ptr, PAPER: tl.constexpr, NOISE: tl.constexpr,
-                  DAMP: tl.constexpr, EMULATE: tl.constexpr, MAGIC: tl.constexpr, BITS: tl.constexpr,
-                  SIGN: tl.constexpr):
-    """The Langevin step of one layer's tile of spins x (force -g) and their velocities, stored in
-    place: `langevin_step_`'s operations in its order, between walls."""
-    kick, h, damping, std = tl.load(coef_ptr), tl.load(coef_ptr + 1), tl.load(coef_ptr + 2), tl.load(coef_ptr + 3)
-    low, high, lo_in, hi_in = tl.load(coef_ptr + 4), tl.load(coef_ptr + 5), tl.load(coef_ptr + 6), tl.load(coef_ptr + 7)
-    inv2w, m2w = tl.load(coef_ptr + 8), tl.load(coef_ptr + 9)
-    v = tl.load(v_ptr + offsets, mask=inside)
-    if PAPER:
-        v = _thermostat(v, v_ptr, offsets, inside, z, damping, std, NOISE, DAMP, EMULATE)
-        v = _fma(g, kick, v, EMULATE)
-        x, v = _drift(x, v, h, low, high, lo_in, hi_in, inv2w, m2w, True, EMULATE, MAGIC, BITS, SIGN)
-    else:
-        v = _fma(g, kick, v, EMULATE)
-        x, v = _drift(x, v, h, low, high, lo_in, hi_in, inv2w, m2w, True, EMULATE, MAGIC, BITS, SIGN)
-        v = _thermostat(v, v_ptr, offsets, inside, z, damping, std, NOISE, DAMP, EMULATE)
-        x, v = _drift(x, v, h, low, high, lo_in, hi_in, inv2w, m2w, True, EMULATE, MAGIC, BITS, SIGN)
-    tl.store(s_ptr + offsets, x, mask=inside)
-    tl.store(v_ptr + offsets, v, mask=inside)
-
-
 @triton.jit(do_not_specialize=["R", "N", "M", "NL"])
 def _forces_kernel(fields_ptr, s_ptr, j_mid_ptr, j_out_ptr, labels_ptr, inverse_ptr, grad_s_ptr, d_first_ptr,
                    partial_j_ptr, v_ptr, coef_ptr, stream_ptr, R, N, M, NL, HIDDEN: tl.constexpr, NP: tl.constexpr,
@@ -147,8 +124,11 @@ def _forces_kernel(fields_ptr, s_ptr, j_mid_ptr, j_out_ptr, labels_ptr, inverse_
         layer = ((l - 1) * R + r) * N * M
         if STEP:
             z = _tile_noise(((l - 1) * R + r) * N, rows, blk, M, stream_ptr, NP, BM)
-            _update_spins(x, force, v_ptr + layer, s_ptr + layer, offsets, inside, z, coef_ptr, PAPER, NOISE, DAMP,
-                          EMULATE, MAGIC, BITS, SIGN)
+            v = tl.load(v_ptr + layer + offsets, mask=inside)
+            x, v = _update(x, v, force, z, v_ptr, offsets, inside, coef_ptr, PAPER, True, NOISE, DAMP, EMULATE, MAGIC,
+                           BITS, SIGN)  # between the walls; z is the noise (NOISE 1), no buffer is read
+            tl.store(s_ptr + layer + offsets, x, mask=inside)
+            tl.store(v_ptr + layer + offsets, v, mask=inside)
         else:
             tl.store(grad_s_ptr + layer + offsets, force, mask=inside)
         x, g = y, g_up

@@ -201,6 +201,26 @@ def _thermostat(v, noise_ptr, i, mask, z, damping, std, NOISE: tl.constexpr, DAM
     return v
 
 
+@triton.jit
+def _update(x, v, g, z, noise_ptr, i, mask, coef_ptr, PAPER: tl.constexpr, WALLS: tl.constexpr, NOISE: tl.constexpr,
+            DAMP: tl.constexpr, EMULATE: tl.constexpr, MAGIC: tl.constexpr, BITS: tl.constexpr, SIGN: tl.constexpr):
+    """One Langevin step of x and v (force -g) with the coefficients at coef_ptr, the C++ step's
+    operations in its order: kick, drift, thermostat, drift (baoa) or thermostat, kick, drift (paper)."""
+    kick, h, damping, std = tl.load(coef_ptr), tl.load(coef_ptr + 1), tl.load(coef_ptr + 2), tl.load(coef_ptr + 3)
+    low, high, lo_in, hi_in = tl.load(coef_ptr + 4), tl.load(coef_ptr + 5), tl.load(coef_ptr + 6), tl.load(coef_ptr + 7)
+    inv2w, m2w = tl.load(coef_ptr + 8), tl.load(coef_ptr + 9)
+    if PAPER:
+        v = _thermostat(v, noise_ptr, i, mask, z, damping, std, NOISE, DAMP, EMULATE)
+        v = _fma(g, kick, v, EMULATE)
+        x, v = _drift(x, v, h, low, high, lo_in, hi_in, inv2w, m2w, WALLS, EMULATE, MAGIC, BITS, SIGN)
+    else:
+        v = _fma(g, kick, v, EMULATE)
+        x, v = _drift(x, v, h, low, high, lo_in, hi_in, inv2w, m2w, WALLS, EMULATE, MAGIC, BITS, SIGN)
+        v = _thermostat(v, noise_ptr, i, mask, z, damping, std, NOISE, DAMP, EMULATE)
+        x, v = _drift(x, v, h, low, high, lo_in, hi_in, inv2w, m2w, WALLS, EMULATE, MAGIC, BITS, SIGN)
+    return x, v
+
+
 @triton.jit(do_not_specialize=["n", "first", "group0"])
 def _step_kernel(x_ptr, v_ptr, g_ptr, noise_ptr, coef_ptr, stream_ptr, n, first, group0,
                  PAPER: tl.constexpr, WALLS: tl.constexpr, NOISE: tl.constexpr, DAMP: tl.constexpr,
@@ -208,9 +228,6 @@ def _step_kernel(x_ptr, v_ptr, g_ptr, noise_ptr, coef_ptr, stream_ptr, n, first,
                  SIGN: tl.constexpr):
     """One step of the elements whose stream values fall in this program's groups (kept in stream
     groups with any noise: a buffer's element i is taken as the stream's value first + i)."""
-    kick, h, damping, std = tl.load(coef_ptr), tl.load(coef_ptr + 1), tl.load(coef_ptr + 2), tl.load(coef_ptr + 3)
-    low, high, lo_in, hi_in = tl.load(coef_ptr + 4), tl.load(coef_ptr + 5), tl.load(coef_ptr + 6), tl.load(coef_ptr + 7)
-    inv2w, m2w = tl.load(coef_ptr + 8), tl.load(coef_ptr + 9)
     group = group0 + tl.program_id(0) * GROUPS
     if NOISE == 1:
         z0, z1, z2, z3, e0 = _group_normals(group, stream_ptr, GROUPS)
@@ -224,18 +241,8 @@ def _step_kernel(x_ptr, v_ptr, g_ptr, noise_ptr, coef_ptr, stream_ptr, n, first,
         z = z0 if lane == 0 else (z1 if lane == 1 else (z2 if lane == 2 else z3))
         i = e0 + lane * 16 - first
         mask = (i >= 0) & (i < n)
-        x = tl.load(x_ptr + i, mask=mask)
-        v = tl.load(v_ptr + i, mask=mask)
-        g = tl.load(g_ptr + i, mask=mask)
-        if PAPER:
-            v = _thermostat(v, noise_ptr, i, mask, z, damping, std, NOISE, DAMP, EMULATE)
-            v = _fma(g, kick, v, EMULATE)
-            x, v = _drift(x, v, h, low, high, lo_in, hi_in, inv2w, m2w, WALLS, EMULATE, MAGIC, BITS, SIGN)
-        else:
-            v = _fma(g, kick, v, EMULATE)
-            x, v = _drift(x, v, h, low, high, lo_in, hi_in, inv2w, m2w, WALLS, EMULATE, MAGIC, BITS, SIGN)
-            v = _thermostat(v, noise_ptr, i, mask, z, damping, std, NOISE, DAMP, EMULATE)
-            x, v = _drift(x, v, h, low, high, lo_in, hi_in, inv2w, m2w, WALLS, EMULATE, MAGIC, BITS, SIGN)
+        x, v = _update(tl.load(x_ptr + i, mask=mask), tl.load(v_ptr + i, mask=mask), tl.load(g_ptr + i, mask=mask), z,
+                       noise_ptr, i, mask, coef_ptr, PAPER, WALLS, NOISE, DAMP, EMULATE, MAGIC, BITS, SIGN)
         tl.store(x_ptr + i, x, mask=mask)
         tl.store(v_ptr + i, v, mask=mask)
 
