@@ -1,6 +1,7 @@
 """The forces of `physics.hamiltonian` on the compiled CPU kernels: ``torch.ops.tdlm.layer_forces``
-for every layer's elementwise work and its small products, and ``torch.ops.tdlm.marked_sums``
-for the first layer's products with two-valued, mostly-unmarked images (binarised MNIST).
+for every layer's elementwise work and its small products, after the first layer's fields as
+GEMMs; for two-valued, mostly-unmarked images (binarised MNIST) ``torch.ops.tdlm.marked_forces``,
+the same kernel between the first layer's products as sums over marked pixels, in one call.
 
 The same interface and physics as `physics.hamiltonian.TorchForces`, with roundings of its own
 (its tanh, sums in a fixed order): results agree with autograd to float round-off and are the
@@ -22,6 +23,8 @@ __all__ = ["MAX_MARKED_SHARE", "MarkedImages", "NativeForces", "marked_images"]
 
 MAX_MARKED_SHARE = 0.35
 """Above this share of marked pixels the dense products are cheaper than the sums over marks."""
+SIMD_PAD = 8
+"""The rows the marked-pixel sums gather are padded to a multiple of this many values."""
 
 
 class MarkedImages(NamedTuple):
@@ -81,8 +84,11 @@ class NativeForces:
         self.scratch = S.new_empty(R, max(N, labels.shape[1]) + labels.shape[1], M)
         self.norms = S.new_empty(n_hidden + 1, R)
         if self.marked is not None:
-            self.weights_t = S.new_empty(images.shape[1], R * N)  # J_1^T, rows gathered for the fields
-            self.d_t = S.new_empty(M, R * N)                      # d_1^T, rows gathered for dE/dJ_1
+            # J_1^T and d_1^T, whose rows the sums over marked pixels gather: whole vectors of
+            # SIMD_PAD values (the columns past R N are never used)
+            padded = -(-R * N // SIMD_PAD) * SIMD_PAD
+            self.weights_t = S.new_zeros(images.shape[1], padded)
+            self.d_t = S.new_zeros(M, padded)
 
     @property
     def first_layer_path(self) -> str:
@@ -92,28 +98,20 @@ class NativeForces:
     @torch.no_grad()
     def __call__(self, state: TdlmState, need_forces: bool = True) -> tuple[Tensor, TdlmState | None]:
         S, J_in, J_mid, J_out = state
-        n_hidden, R, N, M = S.shape
-        J = J_in.reshape(R * N, -1)
-        if self.marked is None:
-            self.dense.fields(J, out=self.fields)
-        else:
-            m = self.marked
-            self.weights_t.copy_(J.T)
-            torch.ops.tdlm.marked_sums(m.image_offsets, m.image_pixels, self.weights_t, J @ m.pixel_base, None,
-                                       m.scale, self.fields)
         g = self.grads
+        if self.marked is not None:  # one compiled call
+            m = self.marked
+            energies = torch.ops.tdlm.marked_forces(
+                S, J_in, J_mid, J_out, self.labels_t, m.image_offsets, m.image_pixels, m.pixel_offsets,
+                m.pixel_images, m.pixel_base, m.scale, self.weights_t, self.fields, self.d_t, self.scratch, self.norms,
+                g.S, g.J_in, g.J_mid, g.J_out, need_forces)
+            return energies, g if need_forces else None
+        R, N = S.shape[1], S.shape[2]
+        self.dense.fields(J_in.reshape(R * N, -1), out=self.fields)
         torch.ops.tdlm.layer_forces(S, J_mid, J_out, self.labels_t, self.fields, g.S, g.J_mid, g.J_out,
                                     self.scratch, self.norms, need_forces)
         energies = self.norms.T.clone()
         if not need_forces:
             return energies, None
-        grad_in = g.J_in.view(R * N, -1)
-        if self.marked is None:
-            self.dense.weight_gradient(self.fields, out=grad_in)  # the kernel left d_1 in the fields
-        else:
-            m = self.marked
-            self.d_t.copy_(self.fields.T)
-            torch.ops.tdlm.marked_sums(m.pixel_offsets, m.pixel_images, self.d_t, self.fields.sum(dim=1),
-                                       m.pixel_base, m.scale, grad_in)
+        self.dense.weight_gradient(self.fields, out=g.J_in.view(R * N, -1))  # the kernel left d_1 in the fields
         return energies, g
-

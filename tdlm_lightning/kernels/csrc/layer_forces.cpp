@@ -19,6 +19,7 @@
 
 #include <cmath>
 
+#include "forces.h"
 #include "tanh.h"
 
 namespace tdlm {
@@ -206,11 +207,32 @@ void backward_layer(const T* J, const T* x, T* th, T* res, T* grad_J, T* grad_x,
   }
 }
 
+// The first layer's d [N, M] of replica r also as columns r N .. of d_t [M, ld] and as its row
+// sums dsum[r N + o] (each in V lanes, then the lanes in order): what the sums over marked
+// pixels take, made while d is in cache.
+template <typename T>
+void first_layer_outputs(const T* d, int64_t N, int64_t M, int64_t ld, int64_t r, T* __restrict d_t,
+                         T* __restrict dsum) {
+  for (int64_t mu = 0; mu < M; mu++)
+    for (int64_t o = 0; o < N; o++) d_t[mu * ld + r * N + o] = d[o * M + mu];
+  for (int64_t o = 0; o < N; o++) {
+    const T* row = d + o * M;
+    T acc[V<T>] = {};
+    int64_t j = 0;
+    for (; j + V<T> <= M; j += V<T>) {
+#pragma omp simd
+      for (int64_t t = 0; t < V<T>; t++) acc[t] += row[j + t];
+    }
+    for (int64_t t = 0; j + t < M; t++) acc[t] += row[j + t];
+    dsum[r * N + o] = lanes_total<T>(acc);
+  }
+}
+
 template <typename T>
 void replica_forces(const at::Tensor& S, const at::Tensor& J_mid, const at::Tensor& J_out, const at::Tensor& labels_t,
                     const at::Tensor& fields, const at::Tensor& grad_S, const at::Tensor& grad_J_mid,
                     const at::Tensor& grad_J_out, const at::Tensor& scratch, const at::Tensor& energies,
-                    bool need_forces, int64_t r) {
+                    const FirstLayerOutputs& first, bool need_forces, int64_t r) {
   const int64_t n_hidden = S.size(0), R = S.size(1), N = S.size(2), M = S.size(3), N_L = J_out.size(1);
   const int64_t layer = N * M;  // one layer of one replica
   const T* s = S.data_ptr<T>() + r * layer;
@@ -224,7 +246,11 @@ void replica_forces(const at::Tensor& S, const at::Tensor& J_mid, const at::Tens
   // Layer 1, from its fields: tanh in place, d_1 left there for dE/dJ_1.
   double norm = forward_layer<T, true>(nullptr, nullptr, s, h1, gs, M, 0, N);
   E[r] = static_cast<T>(norm);
-  if (need_forces) backward_layer<T>(nullptr, nullptr, h1, gs, nullptr, nullptr, M, 0, N, norm);
+  if (need_forces) {
+    backward_layer<T>(nullptr, nullptr, h1, gs, nullptr, nullptr, M, 0, N, norm);
+    if (first.d_t.has_value())
+      first_layer_outputs<T>(h1, N, M, first.d_t->size(1), r, first.d_t->data_ptr<T>(), first.dsum->data_ptr<T>());
+  }
   // Layers 2..L.
   for (int64_t l = 2; l <= n_hidden + 1; l++) {
     const bool top = l == n_hidden + 1;
@@ -249,10 +275,12 @@ void check_same(const at::Tensor& t, const at::Tensor& like, const char* name) {
   TORCH_CHECK(t.device().is_cpu(), "layer_forces: ", name, " must be on the CPU");
 }
 
+}  // namespace
+
 void layer_forces(const at::Tensor& S, const at::Tensor& J_mid, const at::Tensor& J_out, const at::Tensor& labels_t,
                   const at::Tensor& fields, const at::Tensor& grad_S, const at::Tensor& grad_J_mid,
                   const at::Tensor& grad_J_out, const at::Tensor& scratch, const at::Tensor& energies,
-                  bool need_forces) {
+                  bool need_forces, const FirstLayerOutputs& first) {
   TORCH_CHECK(S.dim() == 4, "layer_forces: S must be [L-1, R, N, M]");
   const int64_t n_hidden = S.size(0), R = S.size(1), N = S.size(2), M = S.size(3), N_L = J_out.size(1);
   const std::pair<const at::Tensor*, const char*> all[] = {
@@ -270,23 +298,37 @@ void layer_forces(const at::Tensor& S, const at::Tensor& J_mid, const at::Tensor
   TORCH_CHECK(scratch.numel() >= R * (std::max(N, N_L) + N_L) * M,
               "layer_forces: scratch must hold [R, max(N, N_L) + N_L, M]");
   TORCH_CHECK(energies.numel() == (n_hidden + 1) * R, "layer_forces: energies must be [L, R]");
+  TORCH_CHECK(first.d_t.has_value() == first.dsum.has_value(), "layer_forces: give d_t and dsum together");
+  if (first.d_t.has_value()) {
+    check_same(*first.d_t, S, "d_t");
+    check_same(*first.dsum, S, "dsum");
+    TORCH_CHECK(first.d_t->dim() == 2 && first.d_t->size(0) == M && first.d_t->size(1) >= R * N &&
+                    first.dsum->numel() == R * N,
+                "layer_forces: d_t must be [M, >= R N] and dsum [R N]");
+  }
   AT_DISPATCH_FLOATING_TYPES(S.scalar_type(), "layer_forces", [&] {
     at::parallel_for(0, R, 1, [&](int64_t begin, int64_t end) {
       for (int64_t r = begin; r < end; r++) {
         replica_forces<scalar_t>(S, J_mid, J_out, labels_t, fields, grad_S, grad_J_mid, grad_J_out, scratch,
-                                 energies, need_forces, r);
+                                 energies, first, need_forces, r);
       }
     });
   });
 }
-
-}  // namespace
 
 TORCH_LIBRARY_FRAGMENT(tdlm, m) {
   m.def("layer_forces(Tensor S, Tensor J_mid, Tensor J_out, Tensor labels_t, Tensor(a!) fields, Tensor(b!) grad_S, "
         "Tensor(c!) grad_J_mid, Tensor(d!) grad_J_out, Tensor(e!) scratch, Tensor(f!) energies, bool need_forces) -> ()");
 }
 
-TORCH_LIBRARY_IMPL(tdlm, CPU, m) { m.impl("layer_forces", &layer_forces); }
+// The op: the first layer's d left in the fields only.
+void layer_forces_op(const at::Tensor& S, const at::Tensor& J_mid, const at::Tensor& J_out, const at::Tensor& labels_t,
+                     const at::Tensor& fields, const at::Tensor& grad_S, const at::Tensor& grad_J_mid,
+                     const at::Tensor& grad_J_out, const at::Tensor& scratch, const at::Tensor& energies,
+                     bool need_forces) {
+  layer_forces(S, J_mid, J_out, labels_t, fields, grad_S, grad_J_mid, grad_J_out, scratch, energies, need_forces, {});
+}
+
+TORCH_LIBRARY_IMPL(tdlm, CPU, m) { m.impl("layer_forces", &layer_forces_op); }
 
 }  // namespace tdlm

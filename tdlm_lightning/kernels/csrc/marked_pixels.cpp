@@ -16,6 +16,8 @@
 
 #include <cstring>
 
+#include "forces.h"
+
 namespace tdlm {
 namespace {
 
@@ -39,15 +41,15 @@ template <typename T>
 constexpr int L = int(sizeof(Vec<T>) / sizeof(T));
 static_assert(L<float> == 8 && L<double> == 4);
 
-// acc = sum_{p in members} src[p, c0 .. c0 + K L) in K vectors, then out[c0 + c, row] =
-// offset[c0 + c] a + scale acc[c].
+// acc = sum_{p in members} src[p, c0 .. c0 + K L) in K vectors (src's rows ld apart), then
+// out[c, row] = offset[c] a + scale acc[c - c0] for the columns c0 <= c < C among them.
 template <typename T, int K>
-inline void column_sums(const int32_t* members, int64_t count, const T* src, int64_t C, int64_t c0, const T* offset,
-                        T a, T scale, T* out, int64_t n_rows, int64_t row) {
+inline void column_sums(const int32_t* members, int64_t count, const T* src, int64_t ld, int64_t c0, int64_t C,
+                        const T* offset, T a, T scale, T* out, int64_t n_rows, int64_t row) {
   Vec<T> acc[K];
   for (int k = 0; k < K; k++) acc[k] = Vec<T>{};
   for (int64_t p = 0; p < count; p++) {
-    const T* line = src + static_cast<int64_t>(members[p]) * C + c0;
+    const T* line = src + static_cast<int64_t>(members[p]) * ld + c0;
     for (int k = 0; k < K; k++) {
       Vec<T> v;
       std::memcpy(&v, line + k * L<T>, sizeof v);
@@ -56,27 +58,19 @@ inline void column_sums(const int32_t* members, int64_t count, const T* src, int
   }
   T sums[K * L<T>];
   std::memcpy(sums, acc, sizeof sums);
-  for (int c = 0; c < K * L<T>; c++) out[(c0 + c) * n_rows + row] = offset[c0 + c] * a + scale * sums[c];
-}
-
-// The columns from c0 one at a time (the last few, fewer than a vector).
-template <typename T>
-inline void single_columns(const int32_t* members, int64_t count, const T* src, int64_t C, int64_t c0,
-                           const T* offset, T a, T scale, T* out, int64_t n_rows, int64_t row) {
-  for (int64_t col = c0; col < C; col++) {
-    T acc = 0;
-    for (int64_t p = 0; p < count; p++) acc += src[static_cast<int64_t>(members[p]) * C + col];
-    out[col * n_rows + row] = offset[col] * a + scale * acc;
-  }
+  const int64_t n = std::min<int64_t>(K * L<T>, C - c0);
+  for (int64_t c = 0; c < n; c++) out[(c0 + c) * n_rows + row] = offset[c0 + c] * a + scale * sums[c];
 }
 
 // out[c, row] = offset[c] * (coef ? coef[row] : 1) + scale * sum_{p in list(row)} src[p, c]
-// for rows of a CSR list (offsets [n_rows + 1], members int32); out is [C, n_rows]. The columns
-// go in tiles of up to eight vectors, then one by one.
+// for rows of a CSR list (offsets [n_rows + 1], members int32); out is [C, n_rows], src [n_src,
+// ld] with ld >= C a multiple of a vector (the columns past C are read, not used). The columns
+// go in tiles of up to eight vectors.
 template <typename T>
-void list_sums(const int64_t* offsets, const int32_t* members, const T* src, int64_t C, const T* offset,
+void list_sums(const int64_t* offsets, const int32_t* members, const T* src, int64_t ld, int64_t C, const T* offset,
                const T* coef, T scale, T* out, int64_t n_rows) {
-  using Tile = void (*)(const int32_t*, int64_t, const T*, int64_t, int64_t, const T*, T, T, T*, int64_t, int64_t);
+  using Tile = void (*)(const int32_t*, int64_t, const T*, int64_t, int64_t, int64_t, const T*, T, T, T*, int64_t,
+                        int64_t);
   static constexpr Tile tiles[8] = {column_sums<T, 1>, column_sums<T, 2>, column_sums<T, 3>, column_sums<T, 4>,
                                     column_sums<T, 5>, column_sums<T, 6>, column_sums<T, 7>, column_sums<T, 8>};
   at::parallel_for(0, n_rows, 64, [&](int64_t begin, int64_t end) {
@@ -84,13 +78,10 @@ void list_sums(const int64_t* offsets, const int32_t* members, const T* src, int
       const int32_t* list = members + offsets[row];
       const int64_t count = offsets[row + 1] - offsets[row];
       const T a = coef ? coef[row] : T(1);
-      int64_t c0 = 0;
-      for (; c0 + 8 * L<T> <= C; c0 += 8 * L<T>) tiles[7](list, count, src, C, c0, offset, a, scale, out, n_rows, row);
-      if (const int64_t k = (C - c0) / L<T>; k > 0) {
-        tiles[k - 1](list, count, src, C, c0, offset, a, scale, out, n_rows, row);
-        c0 += k * L<T>;
+      for (int64_t c0 = 0; c0 < C; c0 += 8 * L<T>) {
+        const int64_t k = std::min<int64_t>(8, (C - c0 + L<T> - 1) / L<T>);
+        tiles[k - 1](list, count, src, ld, c0, C, offset, a, scale, out, n_rows, row);
       }
-      single_columns<T>(list, count, src, C, c0, offset, a, scale, out, n_rows, row);
     }
   });
 }
@@ -100,17 +91,22 @@ void check(const at::Tensor& t, at::ScalarType type, const char* name) {
   TORCH_CHECK(t.scalar_type() == type, "marked_sums: ", name, " has dtype ", t.scalar_type(), ", expected ", type);
 }
 
-// out [C, n_rows] from src [n_src, C]; coef, when given, scales offset per row ([n_rows]).
+}  // namespace
+
+// out [C, n_rows] from src [n_src, ld] (C <= ld, ld a multiple of a vector); coef, when given,
+// scales offset per row ([n_rows]).
 void marked_sums(const at::Tensor& offsets, const at::Tensor& members, const at::Tensor& src,
-                 const at::Tensor& offset, const c10::optional<at::Tensor>& coef, double scale,
+                 const at::Tensor& offset, const std::optional<at::Tensor>& coef, double scale,
                  const at::Tensor& out) {
   check(offsets, at::kLong, "offsets");
   check(members, at::kInt, "members");
   check(src, src.scalar_type(), "src");
   check(offset, src.scalar_type(), "offset");
   check(out, src.scalar_type(), "out");
-  TORCH_CHECK(src.dim() == 2 && out.dim() == 2 && out.size(0) == src.size(1) && offset.numel() == src.size(1),
-              "marked_sums: src must be [n_src, C], offset [C] and out [C, n_rows]");
+  TORCH_CHECK(src.dim() == 2 && out.dim() == 2 && out.size(0) <= src.size(1) && offset.numel() == out.size(0),
+              "marked_sums: src must be [n_src, ld >= C], offset [C] and out [C, n_rows]");
+  const int64_t width = src.scalar_type() == at::kDouble ? L<double> : L<float>;
+  TORCH_CHECK(src.size(1) % width == 0, "marked_sums: src's rows must be whole vectors of ", width, " values");
   const int64_t n_rows = out.size(1);
   TORCH_CHECK(offsets.numel() == n_rows + 1, "marked_sums: offsets must have n_rows + 1 entries");
   if (coef) {
@@ -119,18 +115,10 @@ void marked_sums(const at::Tensor& offsets, const at::Tensor& members, const at:
   }
   AT_DISPATCH_FLOATING_TYPES(src.scalar_type(), "marked_sums", [&] {
     list_sums<scalar_t>(offsets.data_ptr<int64_t>(), members.data_ptr<int32_t>(), src.data_ptr<scalar_t>(),
-                        src.size(1), offset.data_ptr<scalar_t>(), coef ? coef->data_ptr<scalar_t>() : nullptr,
-                        static_cast<scalar_t>(scale), out.data_ptr<scalar_t>(), n_rows);
+                        src.size(1), out.size(0), offset.data_ptr<scalar_t>(),
+                        coef ? coef->data_ptr<scalar_t>() : nullptr, static_cast<scalar_t>(scale),
+                        out.data_ptr<scalar_t>(), n_rows);
   });
 }
-
-}  // namespace
-
-TORCH_LIBRARY_FRAGMENT(tdlm, m) {
-  m.def("marked_sums(Tensor offsets, Tensor members, Tensor src, Tensor offset, Tensor? coef, float scale, "
-        "Tensor(a!) out) -> ()");
-}
-
-TORCH_LIBRARY_IMPL(tdlm, CPU, m) { m.impl("marked_sums", &marked_sums); }
 
 }  // namespace tdlm
