@@ -4,12 +4,15 @@ from __future__ import annotations
 
 import importlib.util
 import math
+from dataclasses import replace as dataclass_replace
 from pathlib import Path
 
 import pytest
 import torch
 
 import bench
+import roofline
+import scaling
 from conftest import needs_native
 from tdlm_lightning.physics.hamiltonian import reference_layer_energies
 
@@ -44,7 +47,7 @@ def test_naive_baseline_has_the_same_energy(make_state):
 
 
 def test_benchmark_runs_end_to_end_on_a_tiny_config(capsys):
-    results = bench.main("--M 16 --N 3 --L 3 --replicas 2 --steps 4 --naive-steps 2 --threads 1".split())
+    results = bench.main("--M 16 --N 3 --L 3 --replicas 2 --steps 4 --naive-steps 2 --threads 1 --skip r".split())
     out = capsys.readouterr().out
     for key in ("a", "b", "c", "memory_vs_floor"):
         assert math.isfinite(results[key]) and results[key] > 0, key
@@ -56,7 +59,8 @@ def test_benchmark_runs_end_to_end_on_a_tiny_config(capsys):
 @pytest.mark.parametrize("argv, named", [
     (["--L", "1"], "--L must be an integer >= 2"),
     (["--threads", "0"], "--threads"),
-    (["--skip", "a,x"], "--skip: unknown path(s) x"),
+    (["--skip", "a,x"], "--skip: unknown part(s) x"),
+    (["--figure", "out.png"], "--figure needs --scaling"),
     (["--device", "meta"], "only cpu and cuda"),
     (["--backend", "fast"], "--backend"),
     (["--cuda-graph-steps", "5", "--device", "cpu"], "--cuda-graph-steps needs --device cuda"),
@@ -65,6 +69,48 @@ def test_bench_names_the_bad_flag_before_any_work(argv, named, capsys):
     with pytest.raises(SystemExit):
         bench.parse_args(argv)
     assert named in capsys.readouterr().err
+
+
+@needs_native
+def test_the_roofline_counts_what_the_kernels_do_and_rates_them_against_measured_limits(capsys):
+    limits = roofline.measure_limits(size=128, copy_bytes=1 << 22, repeats=1)
+    assert limits.ops_per_s > 1e8 and limits.bytes_per_s > 1e8  # any CPU of this century
+    machine = bench.make_machine(bench.parse_args("--M 40 --N 4 --L 4 --replicas 2".split()))
+    work = roofline.step_work(machine)
+    assert work["forces"] == roofline.combined(work["first layer"], work["layer kernel"])
+    state_bytes = sum(t.numel() * t.element_size() for t in machine.state)
+    # The update reads x, v and the force and writes x and v: five state-sized passes.
+    assert work["update"].bytes == 5 * state_bytes and work["noise"].bytes == state_bytes
+    # The layer kernel's three small products per layer grow as N^2, its elementwise work as N.
+    wider = roofline.step_work(bench.make_machine(bench.parse_args("--M 40 --N 8 --L 4 --replicas 2".split())))
+    assert 2 * work["layer kernel"].ops < wider["layer kernel"].ops < 4 * work["layer kernel"].ops
+    optimizer = machine.make_optimizer()
+    machine.integrate(2, optimizer)
+    fractions = roofline.report(machine, optimizer, step_seconds=1e-3, repeats=1, limits=limits)
+    out = capsys.readouterr().out
+    # (the first layer's row is the forces' time less the layer kernel's, left out if not positive)
+    assert {"layer kernel", "forces", "noise", "update", "whole step"} <= set(fractions)
+    assert all(math.isfinite(f) and f > 0 for f in fractions.values())
+    assert "G op/s" in out and "GB/s" in out and "binding" in out
+
+
+def test_the_scaling_table_varies_one_axis_at_a_time_in_both_dtypes(tmp_path, monkeypatch):
+    shapes = scaling.shapes()
+    assert {s["dtype"] for s in shapes} == set(scaling.DTYPES)
+    for axis, values in scaling.AXES.items():
+        along = {s[axis] for s in shapes if all(s[k] == v for k, v in scaling.BASE.items() if k != axis)}
+        assert along == set(values), axis
+    assert len(shapes) == len({tuple(sorted(s.items())) for s in shapes})  # no shape twice
+    monkeypatch.setattr(scaling, "MIN_SECONDS", 0.0)
+    args = bench.parse_args("--L 3 --threads 1".split())
+    rows = [scaling.measure(args, {"M": m, "N": 3, "replicas": 2, "dtype": "float64"}) for m in (8, 16)]
+    assert all(r.steps_per_s > 0 and r.mb_per_replica > 0 and r.dof > 0 for r in rows)
+    assert rows[1].dof > rows[0].dof  # the spins grow with M
+    assert math.isclose(rows[0].us_per_replica_step, 1e6 / (rows[0].steps_per_s * 2))
+    figure = tmp_path / "scaling.png"
+    scaling.draw([dataclass_replace(r, M=scaling.BASE["M"], N=scaling.BASE["N"], replicas=scaling.BASE["replicas"])
+                  for r in rows[:1]], figure, "tiny")
+    assert figure.stat().st_size > 1000
 
 
 @pytest.mark.skipif(torch.cuda.is_available(), reason="checks the message on a machine without CUDA")
@@ -84,4 +130,12 @@ def test_the_tree_comparison_times_each_tree_in_its_own_process(capsys, tmp_path
     with pytest.raises(SystemExit):
         compare.main(["--baseline", str(tmp_path)])  # not a checkout: refused before any run
     assert "no benchmarks/bench.py" in capsys.readouterr().err
+
+
+def test_the_tree_comparison_of_the_table_runs_every_shape_the_benchmark_accepts():
+    runs = load_script("compare_trees").table_runs(["--threads", "1"])
+    assert len(runs) == len(scaling.shapes())
+    for run in runs:
+        args = bench.parse_args(run["argv"])
+        assert args.threads == 1 and run["seconds"] > 0
 
