@@ -7,8 +7,8 @@ tensors, each 32 x 32-bit product cut into two exact 16 x 32-bit ones, so no val
 Box-Muller is done in float32 with one torch operation per IEEE operation of the C++ code, in its
 order (a torch operation rounds once; a float32 tensor times a Python float rounds the float to
 float32 first, and every constant here is a float32 value; the square root is corrected to the
-IEEE one), so each value is the C++ one bit for bit (tests/test_philox_torch.py). `philox_fill` picks the compiled fill where it runs, this one
-elsewhere.
+IEEE one), so each value is the C++ one bit for bit (tests/test_philox_torch.py). `philox_fill`
+picks the compiled fill where it runs, this one elsewhere.
 """
 
 from __future__ import annotations
