@@ -37,6 +37,8 @@ RANDOM_MEAN_SQUARE = 1 / 3
 """<S^2> of spins drawn from U(-1, 1): the size of spins that carry no structure."""
 COLLAPSE_THRESHOLD = RANDOM_MEAN_SQUARE / math.e
 """<S_l^2>(t*) below it, 1/e of the U(-1, 1) value: collapsed."""
+SIZE_LINES = ((RANDOM_MEAN_SQUARE, "U(-1, 1): 1/3"), (COLLAPSE_THRESHOLD, "collapsed below 1/(3e)"))
+"""The rule's lines on a figure of <S_l^2>."""
 
 
 def _profile(q_star: QStar, name: str = "q_star") -> tuple[np.ndarray, np.ndarray]:

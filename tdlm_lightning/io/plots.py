@@ -6,6 +6,7 @@ TensorBoard has no log-x axis, so the aging curves are drawn here against log t.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 
 import matplotlib
 
@@ -15,7 +16,6 @@ import pandas as pd  # noqa: E402
 import torch  # noqa: E402
 from torch import Tensor  # noqa: E402
 
-from tdlm_lightning.analysis.phases import COLLAPSE_THRESHOLD, RANDOM_MEAN_SQUARE  # noqa: E402
 
 INV_E = 1 / math.e
 
@@ -83,12 +83,13 @@ def plot_teacher_overlap(frame: pd.DataFrame, quantity: str) -> plt.Figure:
                          title=f"teacher-student overlap of the {what}")
 
 
-SIZE_LINES = ((RANDOM_MEAN_SQUARE, "U(-1, 1): 1/3"), (COLLAPSE_THRESHOLD, "collapsed below 1/(3e)"))
+Lines = Sequence[tuple[float, str]]
+"""Horizontal reference lines (value, label), e.g. `analysis.phases.SIZE_LINES`."""
 
 
-def plot_mean_square(frame: pd.DataFrame) -> plt.Figure:
-    """<S_l^2>(t) of every hidden layer from t = 0, against the U(-1, 1) value 1/3 and the collapse line."""
-    return _layer_figure(_rows(frame, "S2"), SIZE_LINES, xlabel="t (MD time)", ylabel="<S_l^2>(t)",
+def plot_mean_square(frame: pd.DataFrame, lines: Lines = ()) -> plt.Figure:
+    """<S_l^2>(t) of every hidden layer from t = 0, against reference ``lines`` (the phase rule's)."""
+    return _layer_figure(_rows(frame, "S2"), lines, xlabel="t (MD time)", ylabel="<S_l^2>(t)",
                          title="mean square of the spins")
 
 
@@ -105,7 +106,7 @@ def _mark_spawn(ax: plt.Axes, frame: pd.DataFrame) -> None:
         ax.axvline(row.t_w, color="0.5", lw=0.8, ls="--", label=f"spawn, T_kin/kT = {row.mean:.3g}")
 
 
-def plot_cooling(frame: pd.DataFrame) -> plt.Figure:
+def plot_cooling(frame: pd.DataFrame, lines: Lines = ()) -> plt.Figure:
     """E/E0, the kinetic temperature against the bath's, and <S_l^2> on one time axis from t = 0:
     whether the machine has cooled to kT, and what its spins' size did meanwhile."""
     fig, (ax_e, ax_t, ax_s) = plt.subplots(1, 3, figsize=(14, 4), sharex=True)
@@ -118,7 +119,7 @@ def plot_cooling(frame: pd.DataFrame) -> plt.Figure:
         rows = _rows(frame, name)
         ax_t.plot(rows.t, rows["mean"], **style)
     ax_t.set(xscale="log", yscale="log", xlabel="t (MD time)", ylabel="kT", title="kinetic against bath temperature")
-    _draw_layers(ax_s, _rows(frame, "S2"), SIZE_LINES)
+    _draw_layers(ax_s, _rows(frame, "S2"), lines)
     ax_s.set(xlabel="t (MD time)", ylabel="<S_l^2>(t)", title="mean square of the spins")
     for ax in (ax_e, ax_t, ax_s):
         _mark_spawn(ax, frame)
@@ -170,14 +171,14 @@ def plot_aging(frame: pd.DataFrame, quantity: str, layer: int = 0) -> plt.Figure
 
 
 def _mark_collapsed(ax: plt.Axes, layers: pd.DataFrame) -> None:
-    """Shade the layers whose `phase` is "collapsed" (<S_l^2>(t*) below `COLLAPSE_THRESHOLD`)."""
+    """Shade the layers whose `phase` is "collapsed" (`analysis.phases`)."""
     if "phase" not in layers:
         return
     for k, layer in enumerate(layers.layer[layers.phase == "collapsed"]):
         ax.axvspan(layer - 0.5, layer + 0.5, color="0.85", zorder=0, label="collapsed" if k == 0 else None)
 
 
-def plot_q_profile(layers: pd.DataFrame) -> plt.Figure:
+def plot_q_profile(layers: pd.DataFrame, collapse_line: float | None = None) -> plt.Figure:
     """q_l* (raw and self-normalised) against l with the 1/e line, <S_l^2>(t*) with the collapse line,
     the test-time overlaps (Fig. 3d), and the collapsed layers shaded (`analysis.phases`)."""
     fig, ax = plt.subplots(figsize=(5, 4))
@@ -190,7 +191,8 @@ def plot_q_profile(layers: pd.DataFrame) -> plt.Figure:
         if column in layers and layers[column].notna().any():
             ax.errorbar(layers.layer, layers[column], yerr=layers[f"{column}_sem"].fillna(0), label=label, **style)
     ax.axhline(INV_E, color="r", ls="--", lw=0.8, label="1/e (liquid below, self-normalised)")
-    ax.axhline(COLLAPSE_THRESHOLD, color="0.4", ls="-.", lw=0.8, label="1/(3e) (collapsed below, <S_l^2>)")
+    if collapse_line is not None:
+        ax.axhline(collapse_line, color="0.4", ls="-.", lw=0.8, label=f"{collapse_line:.3g} (collapsed below, <S_l^2>)")
     ax.set(xlabel="layer l", ylabel="value at t*", title="liquid, solid and collapsed layers")
     ax.legend(fontsize=7)
     fig.tight_layout()

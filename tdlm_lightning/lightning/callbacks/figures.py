@@ -6,6 +6,7 @@ import lightning as L
 import matplotlib.pyplot as plt
 import torch
 
+from tdlm_lightning.analysis.phases import COLLAPSE_THRESHOLD, SIZE_LINES
 from tdlm_lightning.analysis.run_summary import layer_profile
 from tdlm_lightning.io.atomic import atomic_write
 from tdlm_lightning.lightning.callbacks.recorder import RunRecorder
@@ -38,8 +39,8 @@ class RunFigures(L.Callback):
         figures = {"training": plot_training(frame)}
         measured = set(frame.quantity)
         if "S2" in measured:
-            figures["S2_layers"] = plot_mean_square(frame)
-            figures["cooling"] = plot_cooling(frame)
+            figures["S2_layers"] = plot_mean_square(frame, SIZE_LINES)
+            figures["cooling"] = plot_cooling(frame, SIZE_LINES)
         if "small_fields" in measured:
             figures["small_fields_layers"] = plot_small_fields(frame)
         for quantity in ("c", "C"):
@@ -54,7 +55,7 @@ class RunFigures(L.Callback):
             for quantity in ("q", "q_normalised", "Q"):
                 figures[f"{quantity}_layers_tw{self.spawn_t_w:g}"] = plot_layer_curves(frame, quantity,
                                                                                         self.spawn_t_w)
-            figures["q_star_profile"] = plot_q_profile(layer_profile(frame, self.spawn_t_w))
+            figures["q_star_profile"] = plot_q_profile(layer_profile(frame, self.spawn_t_w), COLLAPSE_THRESHOLD)
         return figures
 
     def on_train_end(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
