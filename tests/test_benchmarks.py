@@ -123,8 +123,8 @@ def test_bench_refuses_cuda_without_a_gpu(capsys):
 @pytest.mark.slow
 def test_the_tree_comparison_times_each_tree_in_its_own_process(capsys, tmp_path):
     compare = load_script("compare_trees")
-    ratio = compare.main(["--baseline", str(ROOT), "--rounds", "1", "--M", "12", "--N", "3", "--L", "3",
-                          "--replicas", "2", "--steps", "3"])
+    (ratio,) = compare.main(["--baseline", str(ROOT), "--rounds", "1", "--M", "12", "--N", "3", "--L", "3",
+                             "--replicas", "2", "--steps", "3"])  # one run: the flags' shape
     out = capsys.readouterr().out
     assert ratio > 0 and "baseline" in out and "this tree" in out and "x" in out.splitlines()[-1]
     with pytest.raises(SystemExit):
