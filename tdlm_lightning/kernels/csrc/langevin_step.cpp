@@ -26,7 +26,7 @@
 namespace {
 
 constexpr int64_t BLOCK = 512;         // elements per pass of the operations, in L1
-constexpr int64_t CHUNK = 16 * BLOCK;  // elements per task of the thread pool: a dozen tasks at 1e5 elements
+constexpr int64_t CHUNK = 4 * BLOCK;   // elements per task of the thread pool: fifty tasks at 1e5 elements
 
 enum class Thermostat { none, damp, buffer, philox };
 
