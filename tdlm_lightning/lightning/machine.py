@@ -26,7 +26,7 @@ from tdlm_lightning.kernels.backend import Backend, resolve
 from tdlm_lightning.physics.native_forces import NativeForces
 from tdlm_lightning.lightning.cuda_graph import GraphedSteps, StepProgram
 from tdlm_lightning.lightning.spin_update import handed_over, step_gradients
-from tdlm_lightning.md import LangevinOptimizer
+from tdlm_lightning.md import LangevinOptimizer, bare_step
 from tdlm_lightning.md.clock import md_steps
 from tdlm_lightning.md.packing import pack, packed_empty_like, span
 from tdlm_lightning.md.schedule import Protocol, TemperatureSchedule
@@ -273,7 +273,7 @@ class ThermalMachine(L.LightningModule):
     def _step(self, optimizer: Any, forces: Any) -> None:
         """One MD step: the forces, then the update (the spins' fused into the forces' pass, `spin_update`)."""
         self._set_grads(step_gradients(self.force_field(), optimizer, self.state, WALLS, forces))
-        optimizer.step()
+        bare_step(optimizer)()
 
     def _run_steps(self, n_steps: int, optimizer: torch.optim.Optimizer) -> None:
         """n_steps MD steps with no bookkeeping (what a CUDA graph captures)."""

@@ -95,8 +95,10 @@ class NativeForces:
         """How the first layer's products run: "marked-pixel sums" or dense GEMMs."""
         return "marked-pixel sums" if self.marked is not None else "GEMMs"
 
-    @torch.no_grad()
     def __call__(self, state: TdlmState, need_forces: bool = True) -> tuple[Tensor, TdlmState | None]:
+        if torch.is_grad_enabled():  # (the MD loop runs without: there no_grad's Python is saved)
+            with torch.no_grad():
+                return self(state, need_forces)
         S, J_in, J_mid, J_out = state
         g = self.grads
         if self.marked is not None:  # one compiled call
