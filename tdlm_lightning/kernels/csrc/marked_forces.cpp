@@ -4,9 +4,9 @@
 // One op instead of the eight torch calls that would join them (two transposes, a product with
 // the pixel base, a row sum, the energies' transpose): the per-call cost of torch's dispatcher
 // is a good part of a small machine's step. The layer kernel writes the first layer's d
-// transposed and summed itself; J_1's transpose runs in tiles on torch's thread pool, and every
-// sum in a fixed order, so, as the kernels it joins, the result depends neither on the thread
-// count nor on the CPU.
+// transposed and summed itself; J_1's transpose runs on torch's thread pool, and every sum in a
+// fixed order, so, as the kernels it joins, the result depends neither on the thread count nor
+// on the CPU.
 //
 // Op (namespace tdlm):
 //   marked_forces   energies [R, L] (returned) and, with need_forces, dE/dx into the gradients
@@ -21,31 +21,33 @@
 namespace tdlm {
 namespace {
 
-// J^T [n_pixels, ld] (rows ld >= C apart) from J [C, n_pixels] in tiles of TILE x TILE, and
-// base = J a (each sum in V lanes, then the lanes in order).
+// J^T [n_pixels, ld] (rows ld >= C apart) from J [C, n_pixels], pixel by pixel (each of J^T's
+// rows written whole, from C rows of J that stay in cache), on torch's thread pool.
 template <typename T>
-void first_layer_inputs(const T* J, const T* a, int64_t C, int64_t n_pixels, int64_t ld, T* J_t, T* base) {
-  constexpr int64_t TILE = 32, V = 8;
-  at::parallel_for(0, (C + TILE - 1) / TILE, 1, [&](int64_t b0, int64_t b1) {
-    for (int64_t r0 = b0 * TILE; r0 < std::min(C, b1 * TILE); r0 += TILE) {
-      for (int64_t c0 = 0; c0 < n_pixels; c0 += TILE)
-        for (int64_t r = r0; r < std::min(C, r0 + TILE); r++)
-          for (int64_t c = c0; c < std::min(n_pixels, c0 + TILE); c++) J_t[c * ld + r] = J[r * n_pixels + c];
-      for (int64_t r = r0; r < std::min(C, r0 + TILE); r++) {
-        const T* row = J + r * n_pixels;
-        T acc[V] = {};
-        int64_t k = 0;
-        for (; k + V <= n_pixels; k += V) {
-#pragma omp simd
-          for (int64_t t = 0; t < V; t++) acc[t] = std::fma(row[k + t], a[k + t], acc[t]);
-        }
-        for (int64_t t = 0; k + t < n_pixels; t++) acc[t] = std::fma(row[k + t], a[k + t], acc[t]);
-        T total = 0;
-        for (int64_t t = 0; t < V; t++) total += acc[t];
-        base[r] = total;
-      }
-    }
+void transpose_weights(const T* J, int64_t C, int64_t n_pixels, int64_t ld, T* J_t) {
+  at::parallel_for(0, n_pixels, 128, [&](int64_t begin, int64_t end) {
+    for (int64_t k = begin; k < end; k++)
+      for (int64_t c = 0; c < C; c++) J_t[k * ld + c] = J[c * n_pixels + k];
   });
+}
+
+// base = J a, each sum in V lanes, then the lanes in order.
+template <typename T>
+void pixel_base_fields(const T* J, const T* a, int64_t C, int64_t n_pixels, T* base) {
+  constexpr int64_t V = 8;
+  for (int64_t r = 0; r < C; r++) {
+    const T* row = J + r * n_pixels;
+    T acc[V] = {};
+    int64_t k = 0;
+    for (; k + V <= n_pixels; k += V) {
+#pragma omp simd
+      for (int64_t t = 0; t < V; t++) acc[t] = std::fma(row[k + t], a[k + t], acc[t]);
+    }
+    for (int64_t t = 0; k + t < n_pixels; t++) acc[t] = std::fma(row[k + t], a[k + t], acc[t]);
+    T total = 0;
+    for (int64_t t = 0; t < V; t++) total += acc[t];
+    base[r] = total;
+  }
 }
 
 at::Tensor marked_forces(const at::Tensor& S, const at::Tensor& J_in, const at::Tensor& J_mid, const at::Tensor& J_out,
@@ -68,15 +70,24 @@ at::Tensor marked_forces(const at::Tensor& S, const at::Tensor& J_in, const at::
               "shape");
   const at::Tensor base = at::empty({C}, S.options()), dsum = at::empty({C}, S.options());
   AT_DISPATCH_FLOATING_TYPES(S.scalar_type(), "marked_forces", [&] {
-    first_layer_inputs<scalar_t>(J_in.const_data_ptr<scalar_t>(), pixel_base.const_data_ptr<scalar_t>(), C, n_pixels,
-                                 weights_t.size(1), weights_t.mutable_data_ptr<scalar_t>(),
-                                 base.mutable_data_ptr<scalar_t>());
+    transpose_weights<scalar_t>(J_in.const_data_ptr<scalar_t>(), C, n_pixels, weights_t.size(1),
+                                weights_t.mutable_data_ptr<scalar_t>());
+    pixel_base_fields<scalar_t>(J_in.const_data_ptr<scalar_t>(), pixel_base.const_data_ptr<scalar_t>(), C, n_pixels,
+                                base.mutable_data_ptr<scalar_t>());
   });
   marked_sums(image_offsets, image_pixels, weights_t, base, std::nullopt, scale, fields.view({C, M}));
   layer_forces(S, J_mid, J_out, labels_t, fields, grad_S, grad_J_mid, grad_J_out, scratch, norms, need_forces,
                {d_t, dsum});
   if (need_forces) marked_sums(pixel_offsets, pixel_images, d_t, dsum, pixel_base, scale, grad_J_in.view({C, n_pixels}));
-  return norms.t().contiguous();
+  const int64_t L = norms.size(0), R = norms.size(1);  // [L, R] to [R, L], by hand (an aten call costs more)
+  at::Tensor energies = at::empty({R, L}, norms.options());
+  AT_DISPATCH_FLOATING_TYPES(S.scalar_type(), "marked_forces", [&] {
+    const scalar_t* from = norms.const_data_ptr<scalar_t>();
+    scalar_t* to = energies.mutable_data_ptr<scalar_t>();
+    for (int64_t r = 0; r < R; r++)
+      for (int64_t l = 0; l < L; l++) to[r * L + l] = from[l * R + r];
+  });
+  return energies;
 }
 
 }  // namespace
