@@ -87,7 +87,7 @@ def test_a_block_never_takes_the_last_step_of_a_lightning_chunk(tiny_config, tmp
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
 @pytest.mark.parametrize("spawn_after", [None, 1])
 def test_a_real_cuda_graph_gives_the_eager_trajectory(spawn_after):
-    """The same as the emulated test, with torch.cuda.CUDAGraph (never run yet: no GPU lent)."""
+    """The same as the emulated test, with torch.cuda.CUDAGraph (runs where CUDA is present)."""
     eager = trajectory(*machine_and_optimizer(device="cuda"), spawn_after=spawn_after)
     graph = GraphedSteps(5)
     graphed = trajectory(*machine_and_optimizer(graph, device="cuda"), spawn_after=spawn_after)
