@@ -34,11 +34,12 @@ constexpr int64_t B = 5;
 template <typename T>
 constexpr int64_t BW = 2 * V<T>;
 constexpr int64_t CHUNK_VALUES = 2048;  // values per chunk of one of a layer's arrays: its four arrays fill L1
+constexpr int64_t MIN_CHUNK = 128;      // images per chunk at least (wide layers: L2), so the loops are long
 
-// Images per chunk for arrays of `rows` rows: a multiple of V, at least V.
+// Images per chunk for arrays of `rows` rows: a multiple of V.
 template <typename T>
 inline int64_t chunk_images(int64_t rows) {
-  return std::max<int64_t>(V<T>, CHUNK_VALUES / std::max<int64_t>(rows, 1) / V<T> * V<T>);
+  return std::max<int64_t>(MIN_CHUNK, CHUNK_VALUES / std::max<int64_t>(rows, 1) / V<T> * V<T>);
 }
 
 template <typename T, typename Acc>
@@ -141,9 +142,8 @@ inline T inverse_norm(double E) {
   return std::isfinite(inv) ? inv : T(0);
 }
 
-// grad_J[a, b] (+)= sum_mu d[a, mu] x[b, mu] over the n images of a chunk for the OT x KT
-// outputs from (o0, k0): OT KT partial sums of V lanes, in vector registers. The chunk's sum
-// is added onto what the chunks before it left (First: the first chunk, which sets it).
+// grad_J[a, b] (+)= sum_mu d[a, mu] x[b, mu] over n images for the OT x KT outputs from (o0,
+// k0): OT KT partial sums of V lanes, in vector registers (first: set grad_J, else add onto it).
 template <typename T, int OT, int KT>
 void weight_tile(const T* d, const T* x, int64_t M, int64_t n, T* grad_J, int64_t n_in, bool first) {
   constexpr int64_t W = V<T>;
@@ -164,7 +164,7 @@ void weight_tile(const T* d, const T* x, int64_t M, int64_t n, T* grad_J, int64_
     }
 }
 
-// dE/dJ (+)= d x^T over one chunk, in tiles of up to 2 rows of d by 4 rows of x.
+// dE/dJ (+)= d x^T over n images, in tiles of up to 2 rows of d by 4 rows of x.
 template <typename T>
 void weight_gradient(const T* d, const T* x, int64_t M, int64_t n, int64_t n_out, int64_t n_in, T* grad_J,
                      bool first) {
@@ -181,8 +181,9 @@ void weight_gradient(const T* d, const T* x, int64_t M, int64_t n, int64_t n_out
   }
 }
 
-// Sweep 2: g = r / E in res, d = g (th^2 - 1) in th; with x, grad_J = d x^T and grad_x += J^T d,
-// chunk by chunk while the chunk's d is in L1.
+// Sweep 2: g = r / E in res, d = g (th^2 - 1) in th, and with x grad_x += J^T d, chunk by chunk
+// while the chunk's d is in L1; then grad_J = d x^T over all the images (its tiles' sums run the
+// whole length: per chunk, a wide layer's many tiles would each cover a few vectors).
 template <typename T>
 void backward_layer(const T* J, const T* x, T* th, T* res, T* grad_J, T* grad_x, int64_t M, int64_t n_in,
                     int64_t n_out, double E) {
@@ -201,10 +202,9 @@ void backward_layer(const T* J, const T* x, T* th, T* res, T* grad_J, T* grad_x,
         h[j] = g * (t * t - T(1));
       }
     }
-    if (x == nullptr) continue;
-    weight_gradient<T>(th + mu, x + mu, M, n, n_out, n_in, grad_J, mu == 0);
-    products<T, true>(J, 1, n_in, th, M, n_out, n_in, grad_x, mu, n);
+    if (x != nullptr) products<T, true>(J, 1, n_in, th, M, n_out, n_in, grad_x, mu, n);
   }
+  if (x != nullptr) weight_gradient<T>(th, x, M, M, n_out, n_in, grad_J, true);
 }
 
 // The first layer's d [N, M] of replica r also as columns r N .. of d_t [M, ld] and as its row
