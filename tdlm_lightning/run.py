@@ -32,6 +32,7 @@ from tdlm_lightning.io.atomic import atomic_write_text, remove_leftovers
 from tdlm_lightning.io.checkpoint_file import CheckpointError, read_checkpoint, resume_point, ways_back
 from tdlm_lightning.io.run_dir import TENSORBOARD, RunDir
 from tdlm_lightning.io.run_lock import RunDirBusy, RunDirLock
+from tdlm_lightning.io.tensorboard_layout import write_aging_layout
 from tdlm_lightning.lightning.callbacks.checkpointing import MdCheckpoint, RunInterrupted
 from tdlm_lightning.lightning.callbacks.correlations import CorrelationMonitor
 from tdlm_lightning.lightning.callbacks.figures import RunFigures
@@ -251,6 +252,8 @@ def _build(cfg: DictConfig, run_dir: Path, prepared: PreparedConfig, lock: RunDi
             "alpha": d.n_train / m.width, "n_steps": machine.total_steps}
     if rank_zero_only.rank == 0:  # of the processes sharing a run (trainer.devices), rank 0 alone writes
         atomic_write_text(RunDir(run_dir).run_info, json.dumps(info, indent=2))
+        if loggers:  # the aging curves of every t_w on one chart, in the Custom Scalars tab
+            write_aging_layout(RunDir(run_dir).tensorboard, m.depth)
     return Run(cfg, run_dir, datamodule, machine, recorder, checkpoint, trainer, None if resume is None else resume[0],
                prepared.steps, lock)
 
