@@ -16,7 +16,8 @@ from hydra.core.hydra_config import HydraConfig
 from hydra.types import RunMode
 from omegaconf import DictConfig
 
-from tdlm_lightning.config import ConfigError, check_override_keys
+from tdlm_lightning.config.schema import ConfigError
+from tdlm_lightning.config.validate import check_override_keys
 from tdlm_lightning.io.atomic import OutputError
 from tdlm_lightning.io.checkpoint_file import CheckpointError
 from tdlm_lightning.io.run_lock import RunDirBusy

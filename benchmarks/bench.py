@@ -36,8 +36,8 @@ from tdlm_lightning.data import BinaryMnist, load_binary_mnist
 from tdlm_lightning.kernels.backend import BACKENDS
 from tdlm_lightning.kernels.build import cpu_description
 from tdlm_lightning.lightning.cuda_graph import WARMUP_STEPS, GraphedSteps
-from tdlm_lightning.lightning.machine import DTYPES, WALLS, ThermalMachine
-from tdlm_lightning.physics.state import TdlmState
+from tdlm_lightning.lightning.machine import WALLS, ThermalMachine
+from tdlm_lightning.physics.state import DTYPES, TdlmState
 
 import roofline
 import scaling

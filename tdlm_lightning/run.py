@@ -25,9 +25,11 @@ from lightning.pytorch.utilities import rank_zero_only
 from omegaconf import DictConfig, OmegaConf
 
 from tdlm_lightning.analysis.run_summary import summarize_run
-from tdlm_lightning.config import ConfigError, RunSteps, resolve_storage_ratio, validate
-from tdlm_lightning.data import TdlmDataModule
-from tdlm_lightning.data_scenarios import datamodule_for, resolve_boundary_widths
+from tdlm_lightning.config.schema import ConfigError
+from tdlm_lightning.config.settings import RunSettings, RunSteps
+from tdlm_lightning.config.validate import validate
+from tdlm_lightning.data.mnist import TdlmDataModule
+from tdlm_lightning.data.scenarios import datamodule_for
 from tdlm_lightning.io.atomic import atomic_write_text, remove_leftovers
 from tdlm_lightning.io.checkpoint_file import CheckpointError, read_checkpoint, resume_point, ways_back
 from tdlm_lightning.io.run_dir import TENSORBOARD, RunDir
@@ -44,9 +46,10 @@ from tdlm_lightning.lightning.callbacks.teacher_overlap import TeacherOverlapMon
 from tdlm_lightning.lightning.callbacks.training_monitor import TrainingMonitor
 from tdlm_lightning.lightning.cuda_graph import GraphedSteps
 from tdlm_lightning.lightning.hparams import log_run_hparams
-from tdlm_lightning.lightning.machine import DTYPES, ThermalMachine
+from tdlm_lightning.lightning.machine import ThermalMachine
 from tdlm_lightning.lightning.sharding import check_devices
 from tdlm_lightning.lightning.strategy import ReplicaShards
+from tdlm_lightning.physics.state import DTYPES
 
 log = logging.getLogger(__name__)
 
@@ -67,22 +70,14 @@ class Run:
     lock: RunDirLock | None = None  # the run directory's, held until `execute` ends (rank 0)
 
 
-@dataclass(frozen=True)
-class PreparedConfig:
-    """What validating a config found: the storage-ratio resolution and its times as MD steps."""
-
-    storage_ratio: dict[str, Any]
-    steps: RunSteps
-
-
 # Bytes per state element held at once: position, velocity, force, noise and force temporaries.
 BYTES_PER_ELEMENT_FACTOR = 8
 
 
-def check_memory(cfg: DictConfig) -> None:
+def check_memory(settings: RunSettings) -> None:
     """Refuse a state that cannot fit in RAM before allocating it (names the biggest key)."""
-    m, d = cfg.machine, cfg.data
-    replicas = cfg.replicas.n_samples * cfg.replicas.n_replicas
+    m, d = settings.machine, settings.data
+    replicas = settings.replicas.n_samples * settings.replicas.n_replicas
     per_replica = (m.depth - 1) * d.n_train * m.width + m.width * m.n_input + (m.depth - 2) * m.width**2 \
         + m.n_output * m.width
     itemsize = 8 if m.dtype == "float64" else 4
@@ -94,23 +89,21 @@ def check_memory(cfg: DictConfig) -> None:
                                f"{needed / 2**30:.1f} GiB, more than this machine's {available / 2**30:.1f} GiB")
 
 
-def check_accelerator(cfg: DictConfig) -> None:
+def check_accelerator(settings: RunSettings) -> None:
     """Refuse a GPU accelerator where torch sees no CUDA device, before Lightning fails on it later
     (a check of this machine, not of the config: `prepare_config` validates GPU presets anywhere)."""
-    accelerator = cfg.trainer.accelerator
+    accelerator = settings.trainer.accelerator
     if accelerator in ("gpu", "cuda") and not torch.cuda.is_available():
         raise ConfigError("trainer.accelerator", f"{accelerator} asks for a CUDA device and torch sees none here "
                                                  "(torch.cuda.is_available() is False); run with trainer=cpu")
 
 
-def prepare_config(cfg: DictConfig) -> PreparedConfig:
-    """Resolve alpha / ln_alpha and the boundary widths, then validate every key; raises ConfigError
-    naming the key."""
-    ratio = resolve_storage_ratio(cfg)
-    resolve_boundary_widths(cfg)
-    steps = validate(cfg)
-    check_memory(cfg)
-    return PreparedConfig(ratio, steps)
+def prepare_config(cfg: DictConfig) -> RunSettings:
+    """Validate every key (resolving alpha / ln_alpha and the boundary widths in `cfg`) and check
+    that the state fits in memory; raises ConfigError naming the key."""
+    settings = validate(cfg)
+    check_memory(settings)
+    return settings
 
 
 def observers(cfg: DictConfig, steps: RunSteps, recorder: RunRecorder, checkpoint: MdCheckpoint) -> list[L.Callback]:
@@ -200,7 +193,7 @@ class LockRunDir(HydraCallback):
 def build_run(cfg: DictConfig, run_dir: str | Path) -> Run:
     """Validate the config, check this machine can run it, and build the run (no MD step is taken here)."""
     prepared = prepare_config(cfg)
-    check_accelerator(cfg)
+    check_accelerator(prepared)
     run_dir = Path(run_dir)
     lock = hold_run_dir(run_dir)
     try:
@@ -211,14 +204,15 @@ def build_run(cfg: DictConfig, run_dir: str | Path) -> Run:
         raise
 
 
-def _build(cfg: DictConfig, run_dir: Path, prepared: PreparedConfig, lock: RunDirLock | None) -> Run:
+def _build(cfg: DictConfig, run_dir: Path, prepared: RunSettings, lock: RunDirLock | None) -> Run:
     """`build_run` once the run directory is held."""
     resume = resolve_checkpoint(cfg.ckpt_path, run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
     L.seed_everything(cfg.seed, workers=True, verbose=False)
     d, m, dyn, rep = cfg.data, cfg.machine, cfg.dynamics, cfg.replicas
     protocol = prepared.steps.protocol  # a constant kT keeps the machine's hyperparameters as they were
-    datamodule = datamodule_for(cfg, DTYPES[m.dtype])
+    datamodule = datamodule_for(prepared.data, n_input=m.n_input, n_output=m.n_output, depth=m.depth,
+                                width=m.width, seed=cfg.seed, dtype=DTYPES[m.dtype])
     machine = ThermalMachine(
         width=m.width, depth=m.depth, n_train=d.n_train, n_input=m.n_input, n_output=m.n_output,
         n_samples=rep.n_samples, dt=dyn.dt, temperature=dyn.temperature, friction=dyn.friction, mass=dyn.mass,
@@ -247,6 +241,7 @@ def _build(cfg: DictConfig, run_dir: Path, prepared: PreparedConfig, lock: RunDi
         callbacks=callbacks, max_epochs=1, max_steps=-1, limit_val_batches=0, num_sanity_val_steps=0,
         enable_checkpointing=False, enable_progress_bar=cfg.trainer.enable_progress_bar,
         enable_model_summary=False, deterministic=True, default_root_dir=str(run_dir),
+        **prepared.trainer.options,
     )
     info = {"config": OmegaConf.to_container(cfg, resolve=True), "storage_ratio": prepared.storage_ratio,
             "alpha": d.n_train / m.width, "n_steps": machine.total_steps}

@@ -9,13 +9,15 @@ import pytest
 
 PACKAGE = Path(__file__).resolve().parents[1] / "tdlm_lightning"
 MAX_LINES = 400
-# The rooms each room may import from (besides itself); the top-level modules (config, data,
-# run) assemble a run and may import anything.
+# The rooms each room may import from (besides itself); the top-level module run.py assembles a
+# run and may import anything. config reads the choice lists of the rooms that implement them.
 ALLOWED = {
     "kernels": set(),
     "physics": {"kernels"},
     "md": {"kernels"},
     "io": set(),
+    "data": {"physics"},
+    "config": {"kernels", "physics", "md", "data"},
     "analysis": {"io", "physics"},
     "lightning": {"kernels", "physics", "md", "io", "analysis"},
 }

@@ -2,9 +2,11 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import subprocess
 import sys
+import typing
 from pathlib import Path
 
 import pytest
@@ -12,8 +14,12 @@ import torch
 from omegaconf import OmegaConf
 
 from conftest import compose
-from tdlm_lightning.config import SCHEMA, ConfigError, check_key, check_override_keys
-from tdlm_lightning.config_page import configuration_markdown, main
+from tdlm_lightning.config.page import configuration_markdown, main
+from tdlm_lightning.config.schema import SCHEMA, ConfigError, check_key
+from tdlm_lightning.config.settings import RunSettings
+from tdlm_lightning.config.trainer import SET_BY_THE_RUN, trainer_arguments
+from tdlm_lightning.config.validate import check_override_keys
+from tdlm_lightning.data.scenarios import DataSpec
 from tdlm_lightning.run import build_run, prepare_config
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -26,6 +32,9 @@ BAD = [
     ("machine.width=0", "machine.width"),
     ("machine.depth=1", "machine.depth"),
     ("data.n_train=0", "data.n_train"),
+    ("data.n_test=0", "data.n_test"),  # the test accuracy A(t) needs a test image
+    ("data.source=emnist", "data.source"),
+    ("data.digits=[0,10]", "data.digits"),
     ("machine.dtype=float16", "machine.dtype"),
     ("dynamics.scheme=verlet", "dynamics.scheme"),
     ("observe.points_per_decade=0.5", "observe.points_per_decade"),
@@ -45,6 +54,9 @@ BAD = [
     ("trainer.cuda_graph_steps=50", "trainer.cuda_graph_steps"),  # on CPU
     ("trainer.cuda_graph_steps=-1", "trainer.cuda_graph_steps"),
     ("machine.backend=cuda", "machine.backend"),
+    ("machine.forces=numeric", "machine.forces"),
+    ("+trainer.max_steps=5", "trainer.max_steps"),  # the run ends at t_max
+    ("+trainer.log_every_n_step=5", "trainer.log_every_n_step"),  # not a lightning.Trainer argument
     *([("trainer.accelerator=gpu", "trainer.accelerator")] if not torch.cuda.is_available() else []),
 ]
 
@@ -102,6 +114,45 @@ def test_storage_ratio_derives_n_or_m(tiny_config, form, value, fix, expected):
     assert info["derived_key"] == next(iter(expected))
 
 
+def _leaf_fields(cls: type, prefix: str = ""):
+    """The dotted names of a settings class's fields, down to the schema's keys."""
+    hints = typing.get_type_hints(cls)
+    for field in dataclasses.fields(cls):
+        key = prefix + field.name
+        if dataclasses.is_dataclass(hints[field.name]) and any(k.startswith(key + ".") for k in SCHEMA):
+            yield from _leaf_fields(hints[field.name], key + ".")
+        else:
+            yield key
+
+
+def test_settings_hold_every_schema_key_once_as_plain_typed_values(tiny_config):
+    assert sorted(_leaf_fields(RunSettings)) == sorted([*SCHEMA, "steps", "storage_ratio", "trainer.options"])
+    settings = prepare_config(tiny_config("data.digits=[3,8]", "observe.t_w_auto=[0.2]", "alpha=5"))
+    assert isinstance(settings.data, DataSpec) and settings.data.digits == (3, 8)
+    assert settings.observe.t_w_auto == (0.2,) and settings.observe.overlap_times is None
+    assert (settings.machine.width, settings.machine.n_input, settings.machine.n_output) == (4, 784, 2)  # derived
+    assert settings.dynamics.schedule.kind == "quench" and settings.trainer.options == {}
+    values = [getattr(section, f.name) for section in (settings.data, settings.machine, settings.dynamics,
+                                                       settings.replicas, settings.observe, settings.trainer)
+              for f in dataclasses.fields(section)]
+    assert not any(OmegaConf.is_config(v) for v in values)
+
+
+def test_any_other_lightning_trainer_argument_passes_through(tiny_config, tmp_path):
+    run = build_run(tiny_config("+trainer.log_every_n_steps=7"), tmp_path / "run")
+    run.lock.release()
+    assert run.trainer.log_every_n_steps == 7
+
+
+def test_trainer_arguments_the_run_sets_are_refused_with_the_reason():
+    with pytest.raises(ConfigError, match="'trainer.callbacks': set by the run itself: the run's observers"):
+        check_override_keys(["+trainer.callbacks=[]"], set())
+    with pytest.raises(ConfigError, match="did you mean 'trainer.precision'"):
+        check_override_keys(["+trainer.precison=64"], set())
+    check_override_keys(["+trainer.precision=64", "trainer.devices=1"], set())
+    assert set(SET_BY_THE_RUN) <= trainer_arguments()  # each one a real lightning.Trainer argument
+
+
 def test_unknown_command_line_key_suggests_the_nearest():
     with pytest.raises(ConfigError, match="did you mean 'machine.width'"):
         check_override_keys(["machine.widht=3"], {"data", "machine"})
@@ -124,7 +175,7 @@ def test_configuration_page_is_generated_from_the_schema(tmp_path, capsys):
     page = configuration_markdown()
     assert all(f"| `{key}` |" in page for key in SCHEMA)
     committed = (ROOT / "docs" / "configuration.md").read_text()
-    assert committed == page, "docs/configuration.md is stale: python -m tdlm_lightning.config_page --out docs/configuration.md"
+    assert committed == page, "docs/configuration.md is stale: python -m tdlm_lightning.config.page --out docs/configuration.md"
     assert main(["--out", str(tmp_path / "page.md")]) == 0
     assert (tmp_path / "page.md").read_text() == page
     assert main([]) == 0

@@ -12,7 +12,7 @@ import torch
 from conftest import needs_native
 from tdlm_lightning.config import ConfigError
 from tdlm_lightning.data import load_binary_mnist
-from tdlm_lightning.data_scenarios import load_scenario
+from tdlm_lightning.data.scenarios import load_scenario
 from tdlm_lightning.lightning.callbacks.teacher_overlap import TeacherOverlapMonitor
 from tdlm_lightning.physics.feedforward import accuracy, forward
 from tdlm_lightning.physics.observables import mean_square, teacher_student_overlap

@@ -17,7 +17,10 @@ from typing import NamedTuple
 import torch
 from torch import Tensor
 
-__all__ = ["REPLICA_DIM", "TdlmState", "uniform_state"]
+__all__ = ["DTYPES", "REPLICA_DIM", "TdlmState", "uniform_state"]
+
+DTYPES = {"float32": torch.float32, "float64": torch.float64}
+"""The floating point types a state may have, by name (`machine.dtype`)."""
 
 REPLICA_DIM = {"S": 1, "J_in": 0, "J_mid": 1, "J_out": 0}
 """The replica dimension of each state tensor."""

@@ -1,14 +1,14 @@
 """The data scenarios of the replica theory: random patterns and a teacher network (`data.kind`).
 
 The theory the TDLM tests is written for random data and for a teacher-student setting; these
-scenarios fix the boundaries S_0, S_L that way, next to the MNIST digits of `tdlm_lightning.data`:
+scenarios fix the boundaries S_0, S_L that way, next to the MNIST digits of `data.mnist`:
 
 * ``"random"``: iid +/-1 inputs S_0 [M, N_0] and iid +/-1 labels S_L [M, N_L]; the test set is
   drawn the same way, independently, so it measures nothing learnable (A ~ 1/2).
 * ``"teacher"``: a teacher of the student's architecture (L layers of weights, widths N_0, N,
   ..., N, N_L) with weights J_l drawn from U(-1, 1) labels its inputs through the sign network,
   S_l = sgn(J_l S_{l-1} / sqrt(N_{l-1})) (`physics.feedforward`). The inputs are iid +/-1
-  (``inputs="random"``) or the MNIST images of `tdlm_lightning.data` (``inputs="mnist"``); the
+  (``inputs="random"``) or the MNIST images of `data.mnist` (``inputs="mnist"``); the
   test inputs are drawn the same way and labelled by the same teacher.
 
 Labels of both are +/-1 patterns, so accuracies use the "sign" readout (every output neuron's
@@ -27,16 +27,14 @@ from typing import Any
 
 import numpy as np
 import torch
-from omegaconf import DictConfig, OmegaConf, open_dict
 from torch import Tensor
 
-from tdlm_lightning.config import ConfigError, check_key
-from tdlm_lightning.data import TdlmDataModule, load_binary_mnist
+from tdlm_lightning.data.mnist import TdlmDataModule, load_binary_mnist
 from tdlm_lightning.physics.feedforward import forward
 from tdlm_lightning.physics.state import TdlmState, uniform_state
 
-__all__ = ["DATA_KINDS", "INPUTS", "MNIST_PIXELS", "Boundaries", "ScenarioDataModule", "datamodule_for",
-           "load_scenario", "random_patterns", "resolve_boundary_widths", "stream_seed", "teach"]
+__all__ = ["DATA_KINDS", "INPUTS", "MNIST_LABELS", "MNIST_PIXELS", "Boundaries", "DataSpec", "ScenarioDataModule",
+           "datamodule_for", "load_scenario", "random_patterns", "stream_seed", "teach"]
 
 DATA_KINDS = ("mnist", "random", "teacher")
 INPUTS = ("mnist", "random")
@@ -87,19 +85,17 @@ def load_scenario(kind: str, inputs: str, *, n_train: int, n_test: int, n_input:
                   width: int, seed: int, dtype: torch.dtype = torch.float32,
                   mnist: dict[str, Any] | None = None) -> Boundaries:
     """The boundaries of a "random" or "teacher" scenario; `mnist` holds `load_binary_mnist`'s
-    source, digits and root for MNIST inputs (their labels are replaced by the teacher's)."""
-    if kind not in DATA_KINDS[1:]:
-        raise ValueError(f"kind must be one of {DATA_KINDS[1:]}, got {kind!r}")
+    source, digits and root for MNIST inputs (their labels are replaced by the teacher's).
+
+    The combination is the config's (`config.derived.resolve_boundary_widths` checks it): MNIST
+    inputs go with kind "teacher" and n_input = 784.
+    """
     if inputs == "mnist":
-        if kind != "teacher" or n_input != MNIST_PIXELS:
-            raise ValueError(f"MNIST inputs need kind 'teacher' and n_input = {MNIST_PIXELS}, got {kind!r}, {n_input}")
         images = load_binary_mnist(**(mnist or {}), n_train=n_train, n_test=n_test, seed=seed, dtype=dtype)
         train, test = images.train_images, images.test_images
-    elif inputs == "random":
+    else:
         train = random_patterns(n_train, n_input, _generator(seed, "train_inputs"), dtype)
         test = random_patterns(n_test, n_input, _generator(seed, "test_inputs"), dtype)
-    else:
-        raise ValueError(f"inputs must be one of {INPUTS}, got {inputs!r}")
     if kind == "random":
         return Boundaries(train, random_patterns(n_train, n_output, _generator(seed, "train_labels"), dtype),
                           test, random_patterns(n_test, n_output, _generator(seed, "test_labels"), dtype),
@@ -151,40 +147,28 @@ class ScenarioDataModule(TdlmDataModule):
                              "seed, machine sizes): a run resumes only with the teacher it was trained on")
 
 
-def resolve_boundary_widths(cfg: DictConfig) -> dict[str, int]:
-    """Check `data.kind` against `data.inputs` and set N_0, N_L where they are null, in place.
+@dataclasses.dataclass(frozen=True)
+class DataSpec:
+    """The config's data group once validated (`config.schema`): what fixes the boundaries
+    (`kind`, `inputs`), where MNIST images come from, and how many images each split holds."""
 
-    MNIST inputs have N_0 = 784 and the MNIST digit labels N_L = 2; random inputs and random or
-    teacher labels default to the hidden width N (all widths equal, as in the theory). Returns
-    the widths set. Raises ConfigError naming the key of a combination that cannot be.
-    """
-    kind, inputs = (check_key(key, OmegaConf.select(cfg, key)) for key in ("data.kind", "data.inputs"))
-    if kind != "teacher" and inputs != kind:
-        raise ConfigError("data.inputs", f"data.kind={kind} draws its own inputs: must be {kind}, got {inputs}")
-    width = check_key("machine.width", cfg.machine.width)
-    wanted = {"machine.n_input": MNIST_PIXELS if inputs == "mnist" else None,
-              "machine.n_output": MNIST_LABELS if kind == "mnist" else None}
-    set_now = {}
-    for key, fixed in wanted.items():
-        value = check_key(key, OmegaConf.select(cfg, key))
-        if value is None:
-            set_now[key] = width if fixed is None else fixed
-        elif fixed is not None and value != fixed:
-            source = "MNIST images" if key == "machine.n_input" else "the MNIST digit labels"
-            raise ConfigError(key, f"must be {fixed} with {source} (data.kind={kind}, data.inputs={inputs}), "
-                                   f"got {value}")
-    with open_dict(cfg):
-        for key, value in set_now.items():
-            OmegaConf.update(cfg, key, value)
-    return set_now
+    kind: str
+    inputs: str
+    source: str
+    root: str | None
+    download: bool
+    n_train: int
+    n_test: int
+    digits: tuple[int, int]
 
 
-def datamodule_for(cfg: DictConfig, dtype: torch.dtype) -> TdlmDataModule:
-    """The datamodule of a validated config's data group: MNIST digits or a scenario of this module."""
-    d, m = cfg.data, cfg.machine
-    if d.kind == "mnist":
-        return TdlmDataModule(source=d.source, n_train=d.n_train, n_test=d.n_test, digits=tuple(d.digits),
-                              seed=cfg.seed, root=d.root, download=d.download)
-    return ScenarioDataModule(d.kind, d.inputs, n_train=d.n_train, n_test=d.n_test, n_input=m.n_input,
-                              n_output=m.n_output, depth=m.depth, width=m.width, seed=cfg.seed, dtype=dtype,
-                              source=d.source, digits=tuple(d.digits), root=d.root, download=d.download)
+def datamodule_for(data: DataSpec, *, n_input: int, n_output: int, depth: int, width: int, seed: int,
+                   dtype: torch.dtype) -> TdlmDataModule:
+    """The datamodule of the data group: MNIST digits, or a scenario of this module for a machine
+    of these sizes."""
+    if data.kind == "mnist":
+        return TdlmDataModule(source=data.source, n_train=data.n_train, n_test=data.n_test, digits=data.digits,
+                              seed=seed, root=data.root, download=data.download)
+    return ScenarioDataModule(data.kind, data.inputs, n_train=data.n_train, n_test=data.n_test, n_input=n_input,
+                              n_output=n_output, depth=depth, width=width, seed=seed, dtype=dtype,
+                              source=data.source, digits=data.digits, root=data.root, download=data.download)

@@ -1,5 +1,5 @@
-"""docs/configuration.md, rendered from the config schema (`tdlm_lightning.config.SCHEMA`):
-``python -m tdlm_lightning.config_page --out docs/configuration.md``."""
+"""docs/configuration.md, rendered from the config schema (`tdlm_lightning.config.schema.SCHEMA`):
+``python -m tdlm_lightning.config.page --out docs/configuration.md``."""
 
 from __future__ import annotations
 
@@ -7,7 +7,8 @@ import argparse
 import sys
 from pathlib import Path
 
-from tdlm_lightning.config import SCHEMA
+from tdlm_lightning.config.schema import SCHEMA
+from tdlm_lightning.config.trainer import SET_BY_THE_RUN
 
 
 def schema_table() -> str:
@@ -32,19 +33,34 @@ an unknown key suggests the nearest valid one. Set a key on the command line
 `conf/config.yaml` and the files of its groups. Times are MD time t = step * dt; a time marked
 "whole steps" must be a whole number of steps of `dynamics.dt`.
 
-This page is generated from `tdlm_lightning.config.SCHEMA` by
-`python -m tdlm_lightning.config_page --out docs/configuration.md`; a test fails when the two differ.
+This page is generated from `tdlm_lightning.config.schema.SCHEMA` by
+`python -m tdlm_lightning.config.page --out docs/configuration.md`; a test fails when the two differ.
+"""
+
+TRAINER_INTRO = """## Other Trainer arguments
+
+Besides the `trainer.*` keys above, any argument of `lightning.Trainer` passes through as it
+is, added to the config with a `+` (`+trainer.log_every_n_steps=10`); Lightning checks its value.
+A name `lightning.Trainer` does not take is refused with the nearest one, and so are the
+arguments a run sets itself:
 """
 
 
+def trainer_table() -> str:
+    """The markdown table of the `lightning.Trainer` arguments a run sets itself, and why."""
+    lines = ["| argument | why the run sets it |", "|---|---|"]
+    lines += [f"| `{name}` | {reason} |" for name, reason in SET_BY_THE_RUN.items()]
+    return "\n".join(lines)
+
+
 def configuration_markdown() -> str:
-    """docs/configuration.md: a short introduction and the key table."""
-    return f"{DOC_INTRO}\n{schema_table()}\n"
+    """docs/configuration.md: a short introduction, the key table and the Trainer arguments."""
+    return f"{DOC_INTRO}\n{schema_table()}\n\n{TRAINER_INTRO}\n{trainer_table()}\n"
 
 
 def main(argv: list[str] | None = None) -> int:
     """Print the configuration page, or write it to --out."""
-    parser = argparse.ArgumentParser(prog="python -m tdlm_lightning.config_page", description=main.__doc__)
+    parser = argparse.ArgumentParser(prog="python -m tdlm_lightning.config.page", description=main.__doc__)
     parser.add_argument("--out", default=None, help="file to write (default: print to stdout)")
     args = parser.parse_args(argv)
     text = configuration_markdown()
