@@ -1,57 +1,7 @@
-"""Train a thermal deep learning machine: `python train.py [-m] key=value ...` (see README).
+"""Train a thermal deep learning machine: `python train.py [-m] key=value ...` (see README); the
+same app as the installed `tdlm-train` command (`tdlm_lightning.train`)."""
 
-A single run that cannot start or go on says why in one line and exits non-zero: a bad config
-key, a checkpoint that cannot be resumed, a run directory another process is writing, an output
-that cannot be written (the disk full, say); SIGTERM/SIGUSR1 save a checkpoint and exit with the
-command that resumes. In a sweep (`-m`) the error goes to Hydra, and the other jobs go on.
-"""
-
-from __future__ import annotations
-
-import sys
-from pathlib import Path
-
-import hydra
-from hydra.core.hydra_config import HydraConfig
-from hydra.types import RunMode
-from omegaconf import DictConfig
-
-from tdlm_lightning.config.schema import ConfigError
-from tdlm_lightning.config.validate import check_override_keys
-from tdlm_lightning.io.atomic import OutputError
-from tdlm_lightning.io.checkpoint_file import CheckpointError
-from tdlm_lightning.io.run_lock import RunDirBusy
-from tdlm_lightning.lightning.callbacks.checkpointing import RunInterrupted
-from tdlm_lightning.run import build_run, execute
-
-CONF = Path(__file__).resolve().parent / "conf"
-NAMED = (ConfigError, CheckpointError, RunDirBusy, OutputError, RunInterrupted)
-
-
-def one_line(error: BaseException, run_dir: str) -> str:
-    """The message a single run exits with."""
-    if isinstance(error, RunInterrupted):
-        return f"interrupted: {error}"
-    if isinstance(error, OutputError):
-        return f"error: {error}; once it can be written, resume with ckpt_path=last hydra.run.dir={run_dir}"
-    return f"error: {error}"
-
-
-@hydra.main(config_path="conf", config_name="config", version_base="1.3")
-def main(cfg: DictConfig) -> dict:
-    hydra_cfg = HydraConfig.get()
-    run_dir = hydra_cfg.runtime.output_dir
-    try:
-        return execute(build_run(cfg, run_dir))
-    except NAMED as error:
-        if hydra_cfg.mode == RunMode.RUN:  # one run: the message alone; in a sweep the other jobs go on
-            sys.exit(one_line(error, run_dir))
-        raise
-
+from tdlm_lightning.train import cli
 
 if __name__ == "__main__":
-    try:
-        check_override_keys(sys.argv[1:], {p.name for p in CONF.iterdir() if p.is_dir()} | {"experiment"})
-    except ConfigError as error:
-        sys.exit(f"error: {error}")
-    main()
+    cli()

@@ -79,8 +79,6 @@ def make_state():
     return random_state
 
 
-CONF_DIR = str(__import__("pathlib").Path(__file__).resolve().parents[1] / "conf")
-
 # No replicas unless a test asks for them (replicas.n_replicas, replicas.t_w).
 TINY = ["data.n_train=20", "data.n_test=20", "machine.width=4", "machine.depth=4", "replicas.n_samples=2",
         "replicas.n_replicas=1", "replicas.t_w=null", "t_max=1.0", "observe.points_per_decade=4",
@@ -92,7 +90,9 @@ def compose(overrides: list[str]):
     from hydra import compose as hydra_compose
     from hydra import initialize_config_dir
 
-    with initialize_config_dir(config_dir=CONF_DIR, version_base="1.3"):
+    from tdlm_lightning.train import CONF_DIR
+
+    with initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3"):
         return hydra_compose(config_name="config", overrides=overrides)
 
 

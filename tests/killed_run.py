@@ -26,8 +26,8 @@ from hydra import compose, initialize_config_dir
 
 from tdlm_lightning.io import atomic
 from tdlm_lightning.run import build_run, execute
+from tdlm_lightning.train import CONF_DIR
 
-CONF = Path(__file__).resolve().parents[1] / "conf"
 PAUSE_LIMIT_S = 300
 
 
@@ -117,7 +117,7 @@ def fault_callback(fault: str) -> AtStep | None:
 
 
 def main(run_dir: str, fault: str, *overrides: str) -> None:
-    with initialize_config_dir(config_dir=str(CONF), version_base="1.3"):
+    with initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3"):
         cfg = compose(config_name="config", overrides=list(overrides))
     callback = fault_callback(fault)
     run = build_run(cfg, run_dir)

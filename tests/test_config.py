@@ -21,9 +21,10 @@ from tdlm_lightning.config.trainer import SET_BY_THE_RUN, trainer_arguments
 from tdlm_lightning.config.validate import check_override_keys
 from tdlm_lightning.data.scenarios import DataSpec
 from tdlm_lightning.run import build_run, prepare_config
+from tdlm_lightning.train import CONF_DIR
 
 ROOT = Path(__file__).resolve().parents[1]
-CONF = ROOT / "conf"
+CONF = CONF_DIR
 
 BAD = [
     ("dynamics.temperature=-1e-5", "dynamics.temperature"),

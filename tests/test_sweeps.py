@@ -18,9 +18,10 @@ from omegaconf import OmegaConf
 from conftest import compose as compose_run
 from tdlm_lightning.analysis.sweep import FINISHED, NOT_STARTED, load_sweep
 from tdlm_lightning.run import build_run, execute, prepare_config
+from tdlm_lightning.train import CONF_DIR
 
 REPO = Path(__file__).resolve().parents[1]
-PRESETS = REPO / "conf" / "experiment"
+PRESETS = CONF_DIR / "experiment"
 BASES = {"paper", "paper_base", "cpu_base", "quick_base", "smoke"}
 BEYOND_THE_PAPER = {"temperature_protocols_quick"}  # no paper figure, so no twins (tests/test_temperature_schedule.py)
 # The experiments of docs/reference_results.md ("To run"): CPU-sized, no paper-scale twin.
@@ -41,7 +42,7 @@ PAPER_TAU_0 = 1e3  # A stays at chance until t ~ tau_0 (Fig. 2a-d; so it does in
 
 
 def _compose(overrides: list[str]):
-    with initialize_config_dir(config_dir=str(REPO / "conf"), version_base="1.3"):
+    with initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3"):
         return compose(config_name="config", overrides=overrides, return_hydra_config=True)
 
 

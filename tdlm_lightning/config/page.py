@@ -25,13 +25,14 @@ def schema_table() -> str:
 
 DOC_INTRO = """# Configuration
 
-Every key of the Hydra config in `conf/`: its meaning, unit and allowed values. A run checks
-every key against this table before any compute and stops with a one-line error naming the key;
-an unknown key suggests the nearest valid one. Set a key on the command line
-(`python train.py dynamics.temperature=1e-4`), through a config group (`data=torchvision`,
-`trainer=gpu`) or an experiment preset (`experiment=fig2_training`); the defaults are in
-`conf/config.yaml` and the files of its groups. Times are MD time t = step * dt; a time marked
-"whole steps" must be a whole number of steps of `dynamics.dt`.
+Every key of the Hydra config in `tdlm_lightning/conf/`: its meaning, unit and allowed values.
+A run checks every key against this table before any compute and stops with a one-line error
+naming the key; an unknown key suggests the nearest valid one. Set a key on the command line
+(`python train.py dynamics.temperature=1e-4`, or `tdlm-train ...` where the package is
+installed), through a config group (`data=torchvision`, `trainer=gpu`) or an experiment preset
+(`experiment=fig2_training`); the defaults are in `tdlm_lightning/conf/config.yaml` and the
+files of its groups. Times are MD time t = step * dt; a time marked "whole steps" must be a
+whole number of steps of `dynamics.dt`.
 
 This page is generated from `tdlm_lightning.config.schema.SCHEMA` by
 `python -m tdlm_lightning.config.page --out docs/configuration.md`; a test fails when the two differ.
