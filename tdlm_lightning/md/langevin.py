@@ -35,19 +35,12 @@ HYPER_CACHE_SIZE = 64  # distinct validated group values kept
 class LangevinOptimizer(StateRoundTrips, torch.optim.Optimizer):
     r"""Underdamped Langevin dynamics with optional elastic walls (k_B = 1, force = -p.grad).
 
-    ``friction`` is a rate per unit time. Schemes, per step of length ``dt``:
-
-    * ``"baoa"`` (default, OpenMM's LangevinMiddle): v += dt F/m; x += dt/2 v; v = a v +
-      sqrt((1-a^2) kT/m) xi with a = exp(-friction dt); x += dt/2 v. The velocities sample
-      exactly kT (m<v^2> = kT); harmonic positions too, at any stable dt.
-    * ``"paper"`` (literal Appendix C): v += dt (F - friction v + sqrt(friction (2-friction) kT)
-      xi)/m; x += dt v. Its velocity damping per step is 1 - friction dt/m but its noise
-      variance is dt times smaller than the fluctuation-dissipation value, so a free particle
-      relaxes to m<v^2> = kT dt (2-friction) / (2 - friction dt/m), about kT*dt, and a harmonic
-      oscillator k x^2/2 to k<x^2> = kT dt (2-friction) / (2 - k dt^2 / (m (2 - friction dt/m))).
-
-    With ``bounds=(low, high)`` positions are reflected specularly into the open interval after
-    every drift, any number of bounces (:func:`~tdlm_lightning.md.walls.reflect_`). dt,
+    ``friction`` is a rate per unit time; ``scheme`` is ``"baoa"`` (default, OpenMM's
+    LangevinMiddle splitting, which samples kT exactly at any dt) or ``"paper"`` (the literal
+    Appendix C update, which samples about kT*dt). With ``bounds=(low, high)`` positions are
+    reflected specularly into the open interval after every drift
+    (:func:`~tdlm_lightning.md.walls.reflect_`). docs/conventions.md ("Time and friction",
+    "The integrator", "Walls") gives the updates and what they sample. dt,
     temperature, friction, mass, bounds and scheme live in each param group and are re-read at
     every step (validated whenever they change), so groups may differ and a schedule (`md.schedule`) may change
     them. Parameters whose ``grad`` is None are skipped (position and velocity frozen); a group

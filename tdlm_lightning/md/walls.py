@@ -1,10 +1,9 @@
 """Elastic hard walls: specular reflection of positions into an open box (low, high).
 
-A particle that leaves the box during a drift is folded back with period 2w (w = high - low),
-the exact trajectory of a free flight between two mirrors, and its velocity is flipped when it
-hit the walls an odd number of times. Nothing is clamped onto a wall: that would pile
-probability mass there. The fold is elementwise and branch-free (no host synchronisation), so
-it can run inside a CUDA graph or a compiled region.
+The physics (a fold with period 2w, w = high - low, the velocity flipped on an odd number of
+bounces, nothing clamped onto a wall) is in docs/conventions.md, "Walls". The fold is
+elementwise and branch-free (no host synchronisation), so it can run inside a CUDA graph or a
+compiled region.
 """
 
 from __future__ import annotations
