@@ -1,19 +1,16 @@
 #!/usr/bin/env bash
-# The GPU check: the Triton kernels compiled, checked against the CPU's numbers, timed kernel by
-# kernel and step by step against the model (benchmarks/step_traffic.py), in one run of at most
-# 8 minutes (GPU_CHECK_SECONDS, default 470, bounds the whole run; each section also has a cap).
+# The GPU check, for anyone with an NVIDIA GPU: the Triton kernels compiled, checked against the
+# CPU's numbers and timed kernel by kernel and step by step against the model
+# (benchmarks/step_traffic.py). From the repository root, after `pip install -e ".[test]"` with
+# a CUDA build of torch (which brings Triton):
 #
-#   bash benchmarks/gpu_check.sh              # from the repository root, on a machine with an NVIDIA GPU
+#   bash benchmarks/gpu_check.sh                 # on the GPU
 #   bash benchmarks/gpu_check.sh --cpu-dry-run   # the same flow on CPU at tiny sizes (Triton's interpreter)
 #
-# Needs Python (PYTHON, default python3) with a CUDA build of torch (with Triton), lightning and
-# pytest; no C++ compiler (the CPU reference is benchmarks/gpu_reference.pt, made by
-# benchmarks/make_gpu_reference.py). Hydra and mlxtend, which the train.py path and the config
-# tests need, are installed from the wheels in .whl/ where that folder exists; to make it on a
-# machine that reaches PyPI:
-#   python3 -m pip wheel --no-deps -w .whl hydra-core==1.3.8 omegaconf==2.3.1 \
-#       antlr4-python3-runtime==4.9.3 mlxtend==0.25.0
-# A missing package or a failed section is reported, and the next section runs.
+# GPU_CHECK_SECONDS (default 470) bounds the whole run and each section has a cap of its own;
+# PYTHON (default python3) is the interpreter. No C++ compiler is needed: the CPU's numbers come
+# from benchmarks/gpu_reference.pt (made by benchmarks/make_gpu_reference.py). A missing package
+# or a failed section is reported, and the next section runs.
 #
 # Output (OUT, default gpu_check_out/): gpu_check.log (all that is printed), sections.jsonl (how
 # each section ended), compile.json, kernel_timings.json, gpu_scaling.json, train_path.json; the
@@ -72,20 +69,6 @@ section() {
     >> "$OUT/sections.jsonl"
 }
 
-install_wheels() {
-  local site=${TMPDIR:-/tmp}/tdlm_gpu_check_site
-  if ! ls .whl/*.whl > /dev/null 2>&1; then
-    echo "no .whl/ folder: Hydra and mlxtend are used only if already installed"
-    return
-  fi
-  if "$PYTHON" -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --target "$site" .whl/*.whl; then
-    export PYTHONPATH="$PYTHONPATH:$site"
-    echo "installed from .whl/: $(cd .whl && echo *.whl)"
-  else
-    echo "installing the wheels of .whl/ failed: the sections that need them report it"
-  fi
-}
-
 versions() {
   command -v nvidia-smi > /dev/null && nvidia-smi --query-gpu=name,memory.total,driver_version,clocks.max.sm \
     --format=csv || echo "nvidia-smi: not found"
@@ -135,7 +118,6 @@ export PYTHON OUT
 export -f versions compile_report correctness
 {
   echo "GPU check: $(date -u +%FT%TZ), at most $TOTAL s$([ "$DRY" = 1 ] && echo ', CPU dry run')"
-  install_wheels
   section "versions" 30 versions
   section "compile report (registers, spills, shared memory, compile time)" 90 compile_report
   section "correctness (reference file, step, noise, first layer, forces, kT and walls, CUDA graphs)" 125 \

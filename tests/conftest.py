@@ -14,8 +14,8 @@ import torch
 from tdlm_lightning.kernels import build, triton_support
 from tdlm_lightning.physics.state import TdlmState
 
-# The suite's tensors are small: one intra-op thread avoids oversubscribing the 2 CI cores
-# (with other processes busy, two threads made small-op tests up to 100x slower here).
+# The suite's tensors are small: one intra-op thread keeps their many tiny ops from
+# oversubscribing the cores that the test processes and the sweeps they start share.
 torch.set_num_threads(1)
 
 

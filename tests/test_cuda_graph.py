@@ -1,9 +1,10 @@
 """Graph-replayed MD blocks (`GraphedSteps`) give the eager trajectory, bit for bit, or fall back to it.
 
-No GPU here: the CUDA capture is stood in for by `graph_emulation.EmulatedGraphBackend`, which
-has a CUDA graph's semantics (Python runs only at capture, tensors are static, host reads during
-capture fail, the generator moves on at each replay). What only a GPU can show (that CUDA
-accepts the capture) is caught at run time by the fallback, tested here with a failing backend.
+Without CUDA the capture is stood in for by `graph_emulation.EmulatedGraphBackend`, which has a
+CUDA graph's semantics (Python runs only at capture, tensors are static, host reads during
+capture fail, the generator moves on at each replay); with CUDA the same checks also run on
+torch.cuda.CUDAGraph. That CUDA accepts a capture is caught at run time by the fallback, tested
+here with a failing backend.
 """
 
 from __future__ import annotations

@@ -21,9 +21,9 @@ t_max: 700.0      # total MD time of the run (t_w + t* when replicas are spawned
 ckpt_path: null    # resume from this checkpoint ('last' = the run dir's last.ckpt)
 
 # The default run differs from the paper in size (M=200 from the embedded data, N_s=2, N_r=2)
-# and in friction (10x the paper's 1e-3), so that it relaxes within 7e4 MD steps on a laptop;
-# the replicas spawned at t_w = 150 give c, C, q, Q up to t* = 550. The `paper` preset restores
-# every paper value. See README, "The default run".
+# and in friction (10x the paper's 1e-3), so that it relaxes within its 7e4 MD steps; the
+# replicas spawned at t_w = 150 give c, C, q, Q up to t* = 550. The `paper` preset restores
+# every paper value.
 dynamics:
   friction: 1.0e-2
 replicas:
