@@ -28,6 +28,7 @@ from tdlm_lightning.analysis.run_summary import summarize_run
 from tdlm_lightning.config.schema import ConfigError
 from tdlm_lightning.config.settings import RunSettings, RunSteps
 from tdlm_lightning.config.validate import validate
+from tdlm_lightning.console import summary_table
 from tdlm_lightning.data.mnist import TdlmDataModule
 from tdlm_lightning.data.scenarios import datamodule_for
 from tdlm_lightning.io.atomic import atomic_write_text, remove_leftovers
@@ -295,5 +296,5 @@ def _execute(run: Run) -> dict[str, Any]:
     info["noise_stream"] = run.trainer.optimizers[0].noise_stream  # and its noise on this (a resume keeps the saved one)
     atomic_write_text(info_path, json.dumps(info, indent=2))
     log_run_hparams(run.trainer.loggers, info["config"], summary, run.machine.md_step)
-    log.info("finished: %s", json.dumps(summary))
+    log.info("%s", summary_table(summary, run.run_dir))
     return summary

@@ -19,6 +19,7 @@ from omegaconf import DictConfig
 
 from tdlm_lightning.config.schema import ConfigError
 from tdlm_lightning.config.validate import check_override_keys
+from tdlm_lightning.console import quiet_third_party
 from tdlm_lightning.io.atomic import OutputError
 from tdlm_lightning.io.checkpoint_file import CheckpointError
 from tdlm_lightning.io.run_lock import RunDirBusy
@@ -41,6 +42,7 @@ def one_line(error: BaseException, run_dir: str) -> str:
 
 @hydra.main(config_path=str(CONF_DIR), config_name="config", version_base="1.3")
 def main(cfg: DictConfig) -> dict:
+    quiet_third_party()
     hydra_cfg = HydraConfig.get()
     run_dir = hydra_cfg.runtime.output_dir
     try:

@@ -11,11 +11,13 @@ feature flags, so nodes of different kinds that share a home directory keep a bu
 from __future__ import annotations
 
 import hashlib
+import logging
 import os
 import platform
 import shutil
 from functools import lru_cache
 from pathlib import Path
+from types import ModuleType
 
 import torch
 
@@ -89,12 +91,28 @@ def _put_ninja_on_path() -> None:
         os.environ["PATH"] = ninja.BIN_DIR + os.pathsep + os.environ.get("PATH", "")
 
 
+def _not_about_cuda_home(record: logging.LogRecord) -> bool:
+    return not record.getMessage().startswith("No CUDA runtime is found")
+
+
+def _import_cpp_extension() -> ModuleType:
+    """torch's cpp_extension, imported without the warning it logs at import where a CUDA toolkit is
+    installed but no GPU runs ("No CUDA runtime is found, using CUDA_HOME=..."): these kernels are
+    CPU code and never use it."""
+    logger = logging.getLogger("torch.utils.cpp_extension")
+    logger.addFilter(_not_about_cuda_home)
+    try:
+        from torch.utils import cpp_extension
+    finally:
+        logger.removeFilter(_not_about_cuda_home)
+    return cpp_extension
+
+
 @lru_cache(maxsize=1)
 def load() -> None:
     """Build (first time only) and load the kernels, registering ``torch.ops.tdlm``; raises
     `KernelBuildError` with the compiler's message when that fails."""
-    from torch.utils import cpp_extension
-
+    cpp_extension = _import_cpp_extension()
     _put_ninja_on_path()
     cpu = hashlib.sha256(cpu_flags().encode()).hexdigest()[:8]
     name = f"tdlm_kernels_{platform.machine().lower()}_{cpu}_{_sources_digest()}"
