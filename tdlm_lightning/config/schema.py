@@ -23,6 +23,7 @@ from tdlm_lightning.md import hyper, schedule
 from tdlm_lightning.md.langevin import INIT_VELOCITIES
 from tdlm_lightning.physics.state import DTYPES
 
+
 class ConfigError(ValueError):
     """A config value is invalid; the message starts with the offending key."""
 
