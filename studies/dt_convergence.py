@@ -17,15 +17,12 @@ import json
 import math
 from pathlib import Path
 
-import matplotlib
-
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt
 import numpy as np
 import pandas as pd
 
+from tdlm_lightning.analysis.plots import subplots
+from tdlm_lightning.analysis.plots.sweep import value_at
 from tdlm_lightning.analysis.sweep import FINISHED, load_sweep
-from tdlm_lightning.analysis.sweep_plots import value_at
 from tdlm_lightning.io.run_dir import RunDir
 
 TIMES = (100.0, 500.0, 2000.0)  # before t_w, and after it (a spawn resets the velocities)
@@ -72,8 +69,8 @@ def summary_row(dt: float, run: Path) -> dict[str, float]:
 
 def plot(by_dt: dict[float, Path], out: Path) -> list[Path]:
     """E/E0 and A against t for every dt; the q_l* profiles."""
-    fig, (ax_e, ax_a) = plt.subplots(1, 2, figsize=(11, 4))
-    fig_q, ax_q = plt.subplots(figsize=(5.5, 4))
+    fig, (ax_e, ax_a) = subplots(1, 2, figsize=(11, 4))
+    fig_q, ax_q = subplots(figsize=(5.5, 4))
     for dt, run in by_dt.items():
         metrics = pd.read_csv(RunDir(run).metrics)
         energy = series(metrics, "energy_ratio")
@@ -95,7 +92,6 @@ def plot(by_dt: dict[float, Path], out: Path) -> list[Path]:
     for figure, path in zip((fig, fig_q), paths):
         figure.tight_layout()
         figure.savefig(path, dpi=110)
-        plt.close(figure)
     return paths
 
 

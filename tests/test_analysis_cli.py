@@ -172,7 +172,7 @@ def test_missing_sweep_dir_is_a_usage_error(tmp_path, capsys):
 def test_starred_values_interpolate_linearly_in_ln_t():
     """A curve linear in ln t (the aging form c ~ a - b ln t) is read exactly between its points;
     outside the measured range there is no value (no extrapolation)."""
-    from tdlm_lightning.analysis.sweep_plots import value_at
+    from tdlm_lightning.analysis.plots.sweep import value_at
 
     t = np.array([1.0, 10.0, 100.0])
     y = 0.9 - 0.1 * np.log(t)

@@ -11,14 +11,9 @@ from matplotlib.figure import Figure
 from scipy import stats
 from scipy.cluster import hierarchy
 
-from tdlm_lightning.analysis.overlap_structure import (
-    cluster_overlap_matrix,
-    overlap_histogram,
-    plot_clustered_overlap,
-    plot_pq,
-    pq_split,
-)
+from tdlm_lightning.analysis.overlap_structure import cluster_overlap_matrix, overlap_histogram, pq_split
 from tdlm_lightning.analysis.phases import fit_xi_vs_ln_alpha
+from tdlm_lightning.analysis.plots.overlaps import plot_clustered_overlap, plot_pq
 from tdlm_lightning.analysis.relaxation import relaxation_time, relaxation_times
 
 PPD = 10  # measurement points per decade
@@ -208,6 +203,28 @@ def test_plot_helpers():
     plot_pq(within, cross, ax_pq, bins=15)
     total, same, different = (patch.get_data().values for patch in ax_pq.patches)
     np.testing.assert_allclose(same + different, total, rtol=1e-12)  # the parts add up to P(Q)
+
+
+def test_the_figures_pick_no_backend_at_import_and_draw_where_saved(tmp_path):
+    """No pyplot (no backend, no global figures) comes with the figure modules or their users; a
+    figure gets the canvas of the format it is saved in."""
+    import subprocess
+    import sys
+
+    modules = ["tdlm_lightning.analysis.plots.run", "tdlm_lightning.analysis.plots.sweep", "tdlm_lightning.analysis.cli"]
+    code = f"import sys; import {', '.join(modules)}; print('matplotlib.pyplot' in sys.modules)"
+    loaded = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    assert loaded.strip() == "False"
+    from tdlm_lightning.analysis.plots.run import plot_aging
+
+    frame = pd.DataFrame({"quantity": "c", "layer": 0, "t_w": [1.0, 1.0, 10.0, 10.0], "t": [1.0, 10.0, 1.0, 10.0],
+                          "step": 0, "mean": [0.3, 0.2, 0.3, 0.25], "sem": 0.01, "n": 2})
+    figure = plot_aging(frame, "c")
+    assert len(figure.axes[0].lines) >= 2  # one curve per t_w
+    figure.savefig(tmp_path / "aging.png")
+    figure.savefig(tmp_path / "aging.pdf")
+    assert (tmp_path / "aging.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert (tmp_path / "aging.pdf").read_bytes()[:5] == b"%PDF-"
 
 
 def test_normalised_relaxation_time_exists_where_the_paper_threshold_is_never_crossed():

@@ -16,12 +16,14 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import matplotlib.pyplot as plt
 import pandas as pd
+from matplotlib.figure import Figure
 
 from tdlm_lightning.analysis import collapse
-from tdlm_lightning.analysis import sweep_plots as sp
-from tdlm_lightning.analysis.protocols import plot_protocols, protocol_table
+from tdlm_lightning.analysis.plots import sweep as sp
+from tdlm_lightning.analysis.plots.collapse import plot_collapse
+from tdlm_lightning.analysis.plots.protocols import plot_protocols
+from tdlm_lightning.analysis.protocols import protocol_table
 from tdlm_lightning.analysis.run_summary import LAYER_COLUMNS
 from tdlm_lightning.analysis.sweep import DAMAGED, FINISHED, gather, load_overlaps, load_sweep
 from tdlm_lightning.io.run_dir import LAYERS, METRICS, RELAXATION
@@ -38,10 +40,9 @@ class Report:
     made: list[tuple[str, str, str, list[str]]] = field(default_factory=list)  # name, title, paper, runs
     skipped: list[tuple[str, str]] = field(default_factory=list)  # title, reason
 
-    def save(self, name: str, title: str, paper: str, fig: plt.Figure, table: pd.DataFrame, runs: list[str]) -> None:
+    def save(self, name: str, title: str, paper: str, fig: Figure, table: pd.DataFrame, runs: list[str]) -> None:
         for ext in ("png", "pdf"):
             fig.savefig(self.out / f"{name}.{ext}", dpi=120)
-        plt.close(fig)
         table.to_csv(self.out / f"{name}.csv", index=False)
         self.made.append((name, title, paper, runs))
         print(f"[tdlm-analyze] made {name}.png/.pdf/.csv ({title})", flush=True)
@@ -177,7 +178,7 @@ def _alpha_collapse(report: Report, finished: pd.DataFrame, layers: pd.DataFrame
     else:
         profiles = collapse.collapse_profiles(layers)
         statistics = collapse.collapse_statistics(profiles)
-        report.save("alpha_collapse", title, "SI S3", collapse.plot_collapse(profiles, statistics), profiles,
+        report.save("alpha_collapse", title, "SI S3", plot_collapse(profiles, statistics), profiles,
                     used(profiles))
         statistics.to_csv(report.out / "alpha_collapse_statistics.csv", index=False)
         print("[tdlm-analyze] wrote alpha_collapse_statistics.csv", flush=True)

@@ -4,15 +4,12 @@
   by the dendrogram's leaf order (Fig. 4b,c,e,f).
 - `pq_split`, `overlap_histogram`: P(Q_l^{ab}) split into same-sample pairs (the right peak of a
   solid layer: one solid) and different-sample pairs (the left peak: different solids).
-- `plot_clustered_overlap`, `plot_pq`: matplotlib helpers in the style of Fig. 4.
 """
 
 from __future__ import annotations
 
 import numpy as np
 import torch
-from matplotlib.axes import Axes
-from matplotlib.image import AxesImage
 from scipy.cluster import hierarchy
 from scipy.spatial.distance import squareform
 
@@ -75,45 +72,3 @@ def overlap_histogram(
     if not np.all(np.isfinite(values)):
         raise ValueError("values must be finite")
     return np.histogram(values, bins=bins, range=value_range, density=True)
-
-
-def plot_clustered_overlap(Q: np.ndarray, ax_matrix: Axes, ax_dendrogram: Axes, title: str = "") -> AxesImage:
-    """Draw the clustered overlap matrix with its complete-linkage tree to its left (Fig. 4b,e).
-
-    Row k of the image and leaf k of the tree are the same replica (order[k]), from the top.
-    Returns the image, for a colour bar.
-    """
-    clustered = cluster_overlap_matrix(Q)
-    R = clustered["order"].size
-    hierarchy.dendrogram(
-        clustered["linkage"], orientation="left", no_labels=True, color_threshold=0, ax=ax_dendrogram,
-        above_threshold_color="k",
-    )
-    # scipy puts leaf k at y = 10 k + 5 from the bottom; flip so that leaf 0 is on top, like row 0.
-    ax_dendrogram.set_ylim(10 * R, 0)
-    ax_dendrogram.set_axis_off()
-    image = ax_matrix.imshow(clustered["sorted_matrix"], cmap="viridis", interpolation="nearest")
-    ax_matrix.set_xticks([])
-    ax_matrix.set_yticks([])
-    ax_matrix.set_title(title)
-    return image
-
-
-def plot_pq(within: np.ndarray, cross: np.ndarray, ax: Axes, bins: int = 50) -> Axes:
-    """P(Q_l^{ab}) over all a < b pairs, and its same-sample and different-sample parts (Fig. 4a,d).
-
-    The parts are weighted by their share of the pairs, so they add up to the total; the
-    self-overlaps Q_aa are left out (they are mean squares, not overlaps between machines).
-    """
-    parts = {"same sample": np.asarray(within, dtype=float), "different samples": np.asarray(cross, dtype=float)}
-    total = np.concatenate(list(parts.values()))
-    density, edges = overlap_histogram(total, bins=bins)
-    ax.stairs(density, edges, color="k", label=f"all pairs ({total.size})")
-    for label, values in parts.items():
-        if values.size:
-            part, _ = overlap_histogram(values, bins=edges)
-            ax.stairs(part * values.size / total.size, edges, label=f"{label} ({values.size})")
-    ax.set_xlabel(r"$Q_l^{ab}$")
-    ax.set_ylabel(r"$P(Q_l^{ab})$")
-    ax.legend()
-    return ax

@@ -3,15 +3,16 @@
 from __future__ import annotations
 
 import lightning as L
-import matplotlib.pyplot as plt
 import torch
+from matplotlib.figure import Figure
 
 from tdlm_lightning.analysis.phases import COLLAPSE_THRESHOLD, SIZE_LINES
+from tdlm_lightning.analysis.plots.run import (plot_aging, plot_cooling, plot_layer_curves, plot_mean_square,
+                                               plot_q_profile, plot_small_fields, plot_spin_histograms,
+                                               plot_teacher_overlap, plot_training)
 from tdlm_lightning.analysis.run_summary import layer_profile
 from tdlm_lightning.io.atomic import atomic_write
 from tdlm_lightning.lightning.callbacks.recorder import RunRecorder
-from tdlm_lightning.io.plots import (plot_aging, plot_cooling, plot_layer_curves, plot_mean_square, plot_q_profile,
-                                     plot_small_fields, plot_spin_histograms, plot_teacher_overlap, plot_training)
 from tdlm_lightning.lightning.sharding import whole_replicas
 from tdlm_lightning.physics.observables import value_histogram
 
@@ -34,7 +35,7 @@ class RunFigures(L.Callback):
         self.recorder = recorder
         self.spawn_t_w = spawn_t_w
 
-    def figures(self) -> dict[str, plt.Figure]:
+    def figures(self) -> dict[str, Figure]:
         frame = self.recorder.table.frame()
         figures = {"training": plot_training(frame)}
         measured = set(frame.quantity)
@@ -73,4 +74,3 @@ class RunFigures(L.Callback):
                 experiment = getattr(logger, "experiment", None)
                 if hasattr(experiment, "add_figure"):
                     experiment.add_figure(f"figures/{name}", fig, global_step=pl_module.md_step, close=False)
-            plt.close(fig)

@@ -11,17 +11,16 @@ from __future__ import annotations
 import math
 
 import matplotlib
+import numpy as np
+import pandas as pd
 
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-import pandas as pd  # noqa: E402
+from matplotlib.figure import Figure
 
-from tdlm_lightning.analysis.overlap_structure import cluster_overlap_matrix, overlap_histogram, pq_split  # noqa: E402
-from tdlm_lightning.analysis.overlap_structure import plot_clustered_overlap, plot_pq  # noqa: E402
-from tdlm_lightning.analysis.phases import fit_xi_vs_ln_alpha  # noqa: E402
+from tdlm_lightning.analysis.overlap_structure import cluster_overlap_matrix, overlap_histogram, pq_split
+from tdlm_lightning.analysis.phases import fit_xi_vs_ln_alpha
+from tdlm_lightning.analysis.plots import INV_E, subplots
+from tdlm_lightning.analysis.plots.overlaps import plot_clustered_overlap, plot_pq
 
-INV_E = 1 / math.e
 TRAINING_QUANTITIES = ("energy_ratio", "test_accuracy_sign", "test_accuracy_tanh")
 
 
@@ -36,9 +35,9 @@ def final_table(runs: pd.DataFrame) -> pd.DataFrame:
     return runs.loc[runs.status == "finished", cols].sort_values(["ln_alpha", "run"]).reset_index(drop=True)
 
 
-def plot_final_vs_alpha(table: pd.DataFrame) -> plt.Figure:
+def plot_final_vs_alpha(table: pd.DataFrame) -> Figure:
     """E*(ln alpha) and A*(ln alpha) of both test networks (Fig. 2e-f)."""
-    fig, (ax_e, ax_a) = plt.subplots(1, 2, figsize=(10, 4))
+    fig, (ax_e, ax_a) = subplots(1, 2, figsize=(10, 4))
     ax_e.semilogy(table.ln_alpha, table.energy_ratio_final, "o-k")
     ax_e.set(xlabel=r"$\ln \alpha$", ylabel="E*/E(0)", title="training energy at t*")
     for name, label in (("sign", "sign network"), ("tanh", "tanh network")):
@@ -57,11 +56,11 @@ def training_series(metrics: pd.DataFrame, key: str) -> pd.DataFrame:
     return rows[["run", key, "quantity", "t", "mean", "sem"]].sort_values([key, "run", "quantity", "t"])
 
 
-def plot_training_series(table: pd.DataFrame, key: str) -> plt.Figure:
+def plot_training_series(table: pd.DataFrame, key: str) -> Figure:
     """E(t)/E(0) and A(t) (solid: sign, dashed: tanh network), one colour per value of key (S1, S6)."""
-    fig, (ax_e, ax_a) = plt.subplots(1, 2, figsize=(10, 4))
+    fig, (ax_e, ax_a) = subplots(1, 2, figsize=(10, 4))
     runs = table.drop_duplicates("run")[["run", key]].reset_index(drop=True)
-    cmap = plt.get_cmap("viridis")
+    cmap = matplotlib.colormaps["viridis"]
     for k, (run, value) in enumerate(runs.itertuples(index=False)):
         color = cmap(k / max(1, len(runs) - 1))
         rows = table[table.run == run]
@@ -78,12 +77,12 @@ def plot_training_series(table: pd.DataFrame, key: str) -> plt.Figure:
     return fig
 
 
-def plot_q_profiles(layers: pd.DataFrame, key: str = "ln_alpha") -> plt.Figure:
+def plot_q_profiles(layers: pd.DataFrame, key: str = "ln_alpha") -> Figure:
     """q_l* against l, one colour per run labelled by key (solid: raw, dashed: self-normalised), the
     collapsed layers crossed, with the 1/e liquid/solid line (Figs. 3d, S5, S6c)."""
-    fig, ax = plt.subplots(figsize=(5.5, 4))
+    fig, ax = subplots(figsize=(5.5, 4))
     runs = layers.drop_duplicates("run")[["run", key]].sort_values(key)
-    cmap = plt.get_cmap("viridis")
+    cmap = matplotlib.colormaps["viridis"]
     for k, (run, value) in enumerate(runs.itertuples(index=False)):
         rows = layers[layers.run == run]
         color = cmap(k / max(1, len(runs) - 1))
@@ -108,7 +107,7 @@ def xi_fit_table(xi: pd.DataFrame) -> pd.DataFrame:
     return pd.DataFrame([{**fit, "n_runs": len(xi)}])
 
 
-def plot_phase_diagram(layers: pd.DataFrame, xi: pd.DataFrame, fit: pd.DataFrame) -> plt.Figure:
+def plot_phase_diagram(layers: pd.DataFrame, xi: pd.DataFrame, fit: pd.DataFrame) -> Figure:
     """ln alpha vs l coloured by q_l* and by the self-normalised q_l*, each with its 1/e contour and
     the collapsed layers crossed, and xi_s(ln alpha) with its fit (Fig. 1b).
 
@@ -121,7 +120,7 @@ def plot_phase_diagram(layers: pd.DataFrame, xi: pd.DataFrame, fit: pd.DataFrame
         cells["q_star_normalised"] = np.nan
     cells = cells.groupby(["ln_alpha", "layer"])[["q_star", "q_star_normalised", "collapsed"]].mean()
     x = np.sort(cells.index.get_level_values(0).unique().to_numpy())
-    fig, (ax_p, ax_n, ax_x) = plt.subplots(1, 3, figsize=(15, 4.2))
+    fig, (ax_p, ax_n, ax_x) = subplots(1, 3, figsize=(15, 4.2))
     for ax, column, name in ((ax_p, "q_star", "q_l*"), (ax_n, "q_star_normalised", "q_l* / sqrt(q_l^aa q_l^bb)")):
         _phase_panel(fig, ax, cells, column, name)
     ax_x.plot(xi.ln_alpha, xi.xi_s, "o", color="k", label=r"$\xi_s$ per run")
@@ -141,7 +140,7 @@ def plot_phase_diagram(layers: pd.DataFrame, xi: pd.DataFrame, fit: pd.DataFrame
     return fig
 
 
-def _phase_panel(fig: plt.Figure, ax: plt.Axes, cells: pd.DataFrame, column: str, name: str) -> None:
+def _phase_panel(fig: Figure, ax: Axes, cells: pd.DataFrame, column: str, name: str) -> None:
     """One (ln alpha, l) map of `column` with its 1/e contour, collapsed cells crossed."""
     grid = cells[column].unstack("layer").sort_index()
     x, l = grid.index.to_numpy(), grid.columns.to_numpy()
@@ -165,13 +164,13 @@ def _edges(centres: np.ndarray) -> np.ndarray:
     return np.concatenate([[2 * centres[0] - mid[0]], mid, [2 * centres[-1] - mid[-1]]])
 
 
-def plot_relaxation_vs_tw(taus: pd.DataFrame, column: str = "tau") -> plt.Figure:
+def plot_relaxation_vs_tw(taus: pd.DataFrame, column: str = "tau") -> Figure:
     """tau_l^c(t_w) and tau_l^C(t_w), one line per layer (Figs. 3b, S3); NaN taus (no 1/e crossing) are gaps.
 
     `column` "tau" is the paper's definition, "tau_normalised" the 1/e time of c(t, t_w)/c(0, t_w).
     """
-    fig, axes = plt.subplots(1, 2, figsize=(10, 4))
-    cmap = plt.get_cmap("viridis")
+    fig, axes = subplots(1, 2, figsize=(10, 4))
+    cmap = matplotlib.colormaps["viridis"]
     for ax, quantity in zip(axes, ("c", "C")):
         rows = taus[(taus.quantity == quantity) & (taus.layer > 0)]
         layers = sorted(rows.layer.unique())
@@ -209,9 +208,9 @@ def starred_vs_tw(metrics: pd.DataFrame) -> pd.DataFrame:
     return pd.DataFrame(records).sort_values(["quantity", "t_w"]).reset_index(drop=True)
 
 
-def plot_starred_vs_tw(table: pd.DataFrame) -> plt.Figure:
+def plot_starred_vs_tw(table: pd.DataFrame) -> Figure:
     """c*, C*, q*, Q* against t_w on a log axis (Fig. 2h)."""
-    fig, ax = plt.subplots(figsize=(5.5, 4))
+    fig, ax = subplots(figsize=(5.5, 4))
     for quantity, rows in table.groupby("quantity"):
         rows = rows.sort_values("t_w")
         ax.semilogx(rows.t_w, rows.value, "o-", label=f"{quantity}*")
@@ -243,13 +242,13 @@ def pq_table(overlaps: dict[str, np.ndarray], bins: int = 30) -> pd.DataFrame:
     return pd.DataFrame(records)
 
 
-def plot_pq_layers(overlaps: dict[str, np.ndarray], bins: int = 30) -> plt.Figure:
+def plot_pq_layers(overlaps: dict[str, np.ndarray], bins: int = 30) -> Figure:
     """P(Q_l^ab) per layer l = 1..L at the last saved time (Fig. 4a,d; S7-S9)."""
     Q, n_s, n_r = overlaps["Q"][-1], int(overlaps["n_samples"]), int(overlaps["n_replicas"])
     n_layers = Q.shape[0]
     cols = min(5, n_layers)
     rows = math.ceil(n_layers / cols)
-    fig, axes = plt.subplots(rows, cols, figsize=(3.2 * cols, 2.8 * rows), squeeze=False)
+    fig, axes = subplots(rows, cols, figsize=(3.2 * cols, 2.8 * rows), squeeze=False)
     for k, ax in enumerate(axes.flat):
         if k >= n_layers:
             ax.set_axis_off()
@@ -278,14 +277,14 @@ def clustered_table(overlaps: dict[str, np.ndarray]) -> pd.DataFrame:
     return pd.concat(frames, ignore_index=True)
 
 
-def plot_clustered_layers(overlaps: dict[str, np.ndarray]) -> plt.Figure:
+def plot_clustered_layers(overlaps: dict[str, np.ndarray]) -> Figure:
     """Every layer's clustered overlap matrix with its dendrogram to the left (Fig. 4b,c,e,f)."""
     Q = overlaps["Q"][-1]
     n_layers = Q.shape[0]
     cols = min(5, n_layers)
     rows = math.ceil(n_layers / cols)
-    fig, axes = plt.subplots(rows, 2 * cols, figsize=(3.4 * cols, 2.9 * rows), squeeze=False,
-                             gridspec_kw={"width_ratios": [1, 3] * cols})
+    fig, axes = subplots(rows, 2 * cols, figsize=(3.4 * cols, 2.9 * rows), squeeze=False,
+                         gridspec_kw={"width_ratios": [1, 3] * cols})
     for k in range(rows * cols):
         ax_d, ax_m = axes[k // cols, 2 * (k % cols)], axes[k // cols, 2 * (k % cols) + 1]
         if k >= n_layers:

@@ -1,4 +1,4 @@
-"""Matplotlib figures of a run's tidy table (shared by the end-of-run callback and the CLI).
+"""Matplotlib figures of a run's tidy table, drawn at the end of a run.
 
 TensorBoard has no log-x axis, so the aging curves are drawn here against log t.
 """
@@ -9,15 +9,15 @@ import math
 from collections.abc import Sequence
 
 import matplotlib
+import pandas as pd
+import torch
+from matplotlib.axes import Axes
+from matplotlib.figure import Figure
+from torch import Tensor
 
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import pandas as pd  # noqa: E402
-import torch  # noqa: E402
-from torch import Tensor  # noqa: E402
+from tdlm_lightning.analysis.plots import INV_E, subplots
 
 
-INV_E = 1 / math.e
 
 
 def _rows(frame: pd.DataFrame, quantity: str, positive_t: bool = True) -> pd.DataFrame:
@@ -25,9 +25,9 @@ def _rows(frame: pd.DataFrame, quantity: str, positive_t: bool = True) -> pd.Dat
     return rows[rows.t > 0] if positive_t else rows
 
 
-def plot_training(frame: pd.DataFrame) -> plt.Figure:
+def plot_training(frame: pd.DataFrame) -> Figure:
     """E(t)/E(0) (total and per layer) and both test accuracies against MD time, log axes."""
-    fig, (ax_e, ax_a) = plt.subplots(1, 2, figsize=(10, 4))
+    fig, (ax_e, ax_a) = subplots(1, 2, figsize=(10, 4))
     for layer, rows in _rows(frame, "energy_ratio").groupby("layer"):
         style = dict(color="k", lw=2, label="total") if layer == 0 else dict(lw=0.8, alpha=0.7, label=f"l={layer}")
         ax_e.loglog(rows.t, rows["mean"], **style)
@@ -44,9 +44,9 @@ def plot_training(frame: pd.DataFrame) -> plt.Figure:
     return fig
 
 
-def _draw_layers(ax: plt.Axes, rows: pd.DataFrame, lines: tuple[tuple[float, str], ...] = ((INV_E, "1/e"),)) -> None:
+def _draw_layers(ax: Axes, rows: pd.DataFrame, lines: tuple[tuple[float, str], ...] = ((INV_E, "1/e"),)) -> None:
     """One line per layer (layer 0 as the dashed global mean) against log t, with horizontal reference lines."""
-    cmap = plt.get_cmap("viridis")
+    cmap = matplotlib.colormaps["viridis"]
     layers = sorted(l for l in rows.layer.unique() if l > 0)
     for k, layer in enumerate(layers):
         r = rows[rows.layer == layer]
@@ -60,23 +60,23 @@ def _draw_layers(ax: plt.Axes, rows: pd.DataFrame, lines: tuple[tuple[float, str
 
 
 def _layer_figure(rows: pd.DataFrame, lines: tuple[tuple[float, str], ...] = ((INV_E, "1/e"),),
-                  **labels: str) -> plt.Figure:
+                  **labels: str) -> Figure:
     """`_draw_layers` on a figure of its own."""
-    fig, ax = plt.subplots(figsize=(5.5, 4))
+    fig, ax = subplots(figsize=(5.5, 4))
     _draw_layers(ax, rows, lines)
     ax.set(**labels)
     fig.tight_layout()
     return fig
 
 
-def plot_layer_curves(frame: pd.DataFrame, quantity: str, t_w: float) -> plt.Figure:
+def plot_layer_curves(frame: pd.DataFrame, quantity: str, t_w: float) -> Figure:
     """One correlation (c, C, q, Q, q_test) against t for every layer at one t_w (Fig. 3a,c; S4)."""
     rows = _rows(frame, quantity)
     return _layer_figure(rows[rows.t_w == t_w], xlabel="t - t_w (MD time)", ylabel=f"{quantity}_l(t, t_w)",
                          title=f"{quantity}, t_w = {t_w:g}")
 
 
-def plot_teacher_overlap(frame: pd.DataFrame, quantity: str) -> plt.Figure:
+def plot_teacher_overlap(frame: pd.DataFrame, quantity: str) -> Figure:
     """The teacher-student overlap R_l(t) ("R", weights) or R^S_l(t) ("R_S", spins) of every layer from t = 0."""
     what = "weights J_l" if quantity == "R" else "hidden spins S_l"
     return _layer_figure(_rows(frame, quantity), xlabel="t (MD time)", ylabel=f"{quantity}_l(t)",
@@ -87,29 +87,29 @@ Lines = Sequence[tuple[float, str]]
 """Horizontal reference lines (value, label), e.g. `analysis.phases.SIZE_LINES`."""
 
 
-def plot_mean_square(frame: pd.DataFrame, lines: Lines = ()) -> plt.Figure:
+def plot_mean_square(frame: pd.DataFrame, lines: Lines = ()) -> Figure:
     """<S_l^2>(t) of every hidden layer from t = 0, against reference ``lines`` (the phase rule's)."""
     return _layer_figure(_rows(frame, "S2"), lines, xlabel="t (MD time)", ylabel="<S_l^2>(t)",
                          title="mean square of the spins")
 
 
-def plot_small_fields(frame: pd.DataFrame) -> plt.Figure:
+def plot_small_fields(frame: pd.DataFrame) -> Figure:
     """The share of local fields |h_l| < 0.1 of every hidden layer from t = 0."""
     return _layer_figure(_rows(frame, "small_fields"), (), xlabel="t (MD time)", ylabel="share of |h_l| < 0.1",
                          title="small local fields h_l = J_l S_(l-1)")
 
 
-def _mark_spawn(ax: plt.Axes, frame: pd.DataFrame) -> None:
+def _mark_spawn(ax: Axes, frame: pd.DataFrame) -> None:
     """A vertical line at the replica spawn, labelled with its quench depth T_kin(t_w) / kT."""
     quench = frame[(frame.quantity == "quench_depth") & (frame.layer == 0)]
     for row in quench.itertuples():
         ax.axvline(row.t_w, color="0.5", lw=0.8, ls="--", label=f"spawn, T_kin/kT = {row.mean:.3g}")
 
 
-def plot_cooling(frame: pd.DataFrame, lines: Lines = ()) -> plt.Figure:
+def plot_cooling(frame: pd.DataFrame, lines: Lines = ()) -> Figure:
     """E/E0, the kinetic temperature against the bath's, and <S_l^2> on one time axis from t = 0:
     whether the machine has cooled to kT, and what its spins' size did meanwhile."""
-    fig, (ax_e, ax_t, ax_s) = plt.subplots(1, 3, figsize=(14, 4), sharex=True)
+    fig, (ax_e, ax_t, ax_s) = subplots(1, 3, figsize=(14, 4), sharex=True)
     energy = _rows(frame, "energy_ratio")
     energy = energy[energy.layer == 0]
     ax_e.loglog(energy.t, energy["mean"], color="k")
@@ -128,13 +128,13 @@ def plot_cooling(frame: pd.DataFrame, lines: Lines = ()) -> plt.Figure:
     return fig
 
 
-def plot_spin_histograms(counts: Tensor, time: float, small_fields: pd.DataFrame | None = None) -> plt.Figure:
+def plot_spin_histograms(counts: Tensor, time: float, small_fields: pd.DataFrame | None = None) -> Figure:
     """P(S_l) of every hidden layer at the end of the run from `counts` [L-1, bins] over [-1, 1],
     each panel titled with the layer's share of small fields |h_l| < 0.1 (rows of that quantity)."""
     n_layers, bins = counts.shape
     columns = min(n_layers, 5)
     rows = -(-n_layers // columns)
-    fig, axes = plt.subplots(rows, columns, figsize=(2.6 * columns, 2.2 * rows), squeeze=False, sharex=True)
+    fig, axes = subplots(rows, columns, figsize=(2.6 * columns, 2.2 * rows), squeeze=False, sharex=True)
     edges = torch.linspace(-1, 1, bins + 1, dtype=torch.float64)
     width = 2 / bins
     for l, ax in enumerate(axes.flat, start=1):
@@ -155,11 +155,11 @@ def plot_spin_histograms(counts: Tensor, time: float, small_fields: pd.DataFrame
     return fig
 
 
-def plot_aging(frame: pd.DataFrame, quantity: str, layer: int = 0) -> plt.Figure:
+def plot_aging(frame: pd.DataFrame, quantity: str, layer: int = 0) -> Figure:
     """A correlation against t for every measured t_w (aging, Fig. 2g, S2)."""
     rows = _rows(frame, quantity)
     rows = rows[rows.layer == layer]
-    fig, ax = plt.subplots(figsize=(5.5, 4))
+    fig, ax = subplots(figsize=(5.5, 4))
     for t_w, r in rows.groupby("t_w"):
         ax.errorbar(r.t, r["mean"], yerr=r["sem"].fillna(0), lw=1, label=f"t_w = {t_w:g}")
     ax.set_xscale("log")
@@ -170,7 +170,7 @@ def plot_aging(frame: pd.DataFrame, quantity: str, layer: int = 0) -> plt.Figure
     return fig
 
 
-def _mark_collapsed(ax: plt.Axes, layers: pd.DataFrame) -> None:
+def _mark_collapsed(ax: Axes, layers: pd.DataFrame) -> None:
     """Shade the layers whose `phase` is "collapsed" (`analysis.phases`)."""
     if "phase" not in layers:
         return
@@ -178,10 +178,10 @@ def _mark_collapsed(ax: plt.Axes, layers: pd.DataFrame) -> None:
         ax.axvspan(layer - 0.5, layer + 0.5, color="0.85", zorder=0, label="collapsed" if k == 0 else None)
 
 
-def plot_q_profile(layers: pd.DataFrame, collapse_line: float | None = None) -> plt.Figure:
+def plot_q_profile(layers: pd.DataFrame, collapse_line: float | None = None) -> Figure:
     """q_l* (raw and self-normalised) against l with the 1/e line, <S_l^2>(t*) with the collapse line,
     the test-time overlaps (Fig. 3d), and the collapsed layers shaded (`analysis.phases`)."""
-    fig, ax = plt.subplots(figsize=(5, 4))
+    fig, ax = subplots(figsize=(5, 4))
     _mark_collapsed(ax, layers)
     ax.errorbar(layers.layer, layers.q_star, yerr=layers.q_star_sem.fillna(0), marker="o", label="q_l* (training)")
     for column, style, label in (("q_star_normalised", dict(marker="o", mfc="none", ls="--"),
