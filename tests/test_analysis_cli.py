@@ -1,5 +1,5 @@
 """tdlm-analyze on tiny real sweeps: the files it makes, and that its tables are the run outputs
-(A*, xi_s, q_l*, tau, overlaps) and the xi_s fit is fit_xi_vs_ln_alpha of the runs' own values."""
+(A*, xi_s, q_l*, tau, overlaps) and the xi_s fit is the least-squares line of the runs' own values."""
 
 from __future__ import annotations
 
@@ -16,7 +16,7 @@ import pandas as pd
 import pytest
 
 from tdlm_lightning.analysis.cli import main
-from tdlm_lightning.analysis.phases import COLLAPSE_THRESHOLD, fit_xi_vs_ln_alpha
+from tdlm_lightning.analysis.phases import COLLAPSE_THRESHOLD
 
 REPO = Path(__file__).resolve().parents[1]
 SWEEPS = {"alpha": ["ln_alpha=1.0,1.5,2.0"], "t_w": ["replicas.t_w=0.2,0.5"]}
@@ -82,9 +82,10 @@ def test_final_table_and_xi_fit_are_the_runs_values(analysed, tiny_sweeps):
     xi = pd.read_csv(analysed["alpha"] / "xi_s.csv")
     assert sorted(zip(xi.ln_alpha.round(9), xi.xi_s)) == sorted(zip(np.round(ln_alpha, 9), xi_s))
     fit = pd.read_csv(analysed["alpha"] / "xi_fit.csv").iloc[0]
-    expected = fit_xi_vs_ln_alpha(ln_alpha, xi_s)
-    for key in ("slope", "intercept", "slope_stderr"):
-        assert fit[key] == pytest.approx(expected[key], abs=1e-12), key
+    # The least-squares line by another implementation, its covariance scaled by the residuals / (n - 2).
+    (slope, intercept), covariance = np.polyfit(ln_alpha, xi_s, 1, cov=True)
+    for key, value in (("slope", slope), ("intercept", intercept), ("slope_stderr", math.sqrt(covariance[0, 0]))):
+        assert fit[key] == pytest.approx(value, abs=1e-12), key
 
 
 def test_phase_diagram_table_is_every_runs_layer_profile(analysed, tiny_sweeps):
@@ -97,8 +98,9 @@ def test_phase_diagram_table_is_every_runs_layer_profile(analysed, tiny_sweeps):
     # Both readings and the collapse test travel with the profile.
     for column in ("q_star_normalised", "s2_star"):
         np.testing.assert_array_equal(merged[f"{column}_x"], merged[f"{column}_y"])
-    assert set(grid.phase) <= {"liquid", "solid", "collapsed"}
-    assert ((grid.phase == "collapsed") == (grid.s2_star < COLLAPSE_THRESHOLD)).all()
+    collapsed = grid.s2_star < COLLAPSE_THRESHOLD  # the phase rule: size first, then the self-normalised q*
+    solid = ~collapsed & (grid.q_star_normalised >= 1 / math.e)
+    assert (grid.phase == np.where(collapsed, "collapsed", np.where(solid, "solid", "liquid"))).all()
     profile = pd.read_csv(analysed["alpha"] / "q_profiles_vs_ln_alpha.csv")
     assert {"q_star", "q_star_normalised", "s2_star", "phase"} <= set(profile.columns)
 
@@ -160,7 +162,8 @@ def test_unfinished_and_not_started_runs_are_listed_not_fatal(tiny_sweeps, tmp_p
     assert list(runs.status) == ["finished", "unfinished", "not_started"]
     index = (tmp_path / "out" / "index.md").read_text()
     assert "run01 (unfinished), run02 (not_started)" in index
-    assert "fewer than 2 ln alpha values" in index or "ln alpha takes a single value" in index
+    # One finished run left: nothing varies, so the ln alpha figures have a single value to draw.
+    assert "phase diagram and xi_s(ln alpha) fit: ln alpha takes a single value" in index
 
 
 def test_missing_sweep_dir_is_a_usage_error(tmp_path, capsys):

@@ -64,6 +64,6 @@ def test_tdlm_analyze_draws_the_collapse_of_a_one_alpha_sweep(tmp_path):
     drawn = pd.read_csv(out / "alpha_collapse.csv")
     assert sorted(drawn.data.unique()) == ["mnist", "random"] and len(drawn) == 8
     statistics = pd.read_csv(out / "alpha_collapse_statistics.csv")
-    expected = collapse_statistics(_profiles("mnist")).chi2.tolist()  # the same profiles for both kinds
-    for data in ("mnist", "random"):
-        assert statistics[statistics.data == data].chi2.tolist() == pytest.approx(expected)
+    for data in ("mnist", "random"):  # the same profiles for both kinds: the chi2 worked out above
+        chi2 = statistics[statistics.data == data].set_index("layer").chi2
+        assert chi2.to_dict() == pytest.approx({0: 2.0, 1: 2.0, 2: 0.0})

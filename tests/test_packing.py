@@ -57,7 +57,7 @@ def test_spans_need_one_storage_in_order_without_gaps():
     assert torch.equal(spans([a, b, c]), flat) and spans([a, b, c]).data_ptr() == flat.data_ptr()
     assert spans([b, a]) is None                    # out of order
     assert spans([a, flat[4:7]]) is None            # a gap
-    assert spans([flat.view(2, 5).T]) is None or flat.view(2, 5).T.is_contiguous()  # non-contiguous
+    assert spans([flat.view(2, 5).T]) is None       # non-contiguous
     assert span([a, torch.arange(3.0, 7.0)]) is None  # another storage
     assert span([a, b.double()]) is None            # another dtype
 

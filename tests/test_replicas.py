@@ -125,8 +125,7 @@ def test_tidy_file_tensorboard_and_figures_agree(spawned_run):
     layers = pd.read_csv(run_dir / "layers.csv")
     last = rows(frame, "q").query("layer > 0")
     last = last[last.step == last.step.max()].sort_values("layer")
-    np.testing.assert_allclose(layers.q_star, last["mean"])
-    assert set(layers.phase) <= {"liquid", "solid", "collapsed"}
+    np.testing.assert_allclose(layers.q_star, last["mean"])  # the phases: the test below
 
 
 def test_mean_square_and_normalised_overlap_are_logged_and_sane(spawned_run):
@@ -231,7 +230,6 @@ def test_small_fields_and_spin_histograms_are_logged(spawned_run):
     run, run_dir, frame, _ = spawned_run
     small = frame[frame.quantity == "small_fields"]
     assert set(small.step) == set(frame[frame.quantity == "S2"].step)
-    assert ((small["mean"] >= 0) & (small["mean"] <= 1)).all()
     fields = local_fields(run.machine.state, run.machine.images)  # the state at t_max
     share = [(h.abs() < 0.1).double().mean(dim=(1, 2)).reshape(N_SAMPLES, N_REPLICAS).mean(dim=1).mean()
              for h in fields]

@@ -41,20 +41,41 @@ def test_same_seed_same_trajectory_different_seed_differs(tiny_config, tmp_path)
     assert not torch.equal(first.machine.J_in, third.machine.J_in)
 
 
-def test_energy_falls_and_stays_finite(tiny_config, tmp_path):
-    _, summary, frame = run_tiny(tiny_config("t_max=5.0"), tmp_path)
+def network_accuracy(weights: list[np.ndarray], images: np.ndarray, labels: np.ndarray, activation: str) -> float:
+    """Appendix D's test network image by image in float64 numpy: the share of images whose
+    argmax class is the label's, averaged over the replicas (one per sample here)."""
+    shares = []
+    for r in range(weights[0].shape[0]):
+        hits = 0
+        for image, label in zip(images, labels):
+            x = image
+            for J in weights[:-1]:
+                field = J[r] @ x
+                x = np.where(field >= 0, 1.0, -1.0) if activation == "sign" else np.tanh(field)
+            hits += int(np.argmax(weights[-1][r] @ x) == np.argmax(label))
+        shares.append(hits / len(images))
+    return float(np.mean(shares))
+
+
+def test_energy_falls_and_the_final_accuracies_are_the_final_weights(tiny_config, tmp_path):
+    run, summary, frame = run_tiny(tiny_config("t_max=5.0"), tmp_path)
     ratio = frame[(frame.quantity == "energy_ratio") & (frame.layer == 0)].sort_values("step")["mean"].to_numpy()
     assert ratio[0] == pytest.approx(1.0)
     assert np.isfinite(ratio).all() and ratio[-1] < 0.9
-    for name in ("test_accuracy_sign", "test_accuracy_tanh", "train_accuracy_sign", "train_accuracy_tanh"):
-        assert 0.0 <= summary[f"{name}_final"] <= 1.0
+    weights = [J.detach().double().numpy() for J in run.machine.state.weight_layers()]
+    data = run.datamodule.data
+    for split, images, labels in (("test", data.test_images, data.test_labels),
+                                  ("train", data.train_images, data.train_labels)):
+        for activation in ("sign", "tanh"):
+            expected = network_accuracy(weights, images.double().numpy(), labels.numpy(), activation)
+            # float64 fields of the float32 weights: a sign flips only for a field within round-off of 0
+            assert summary[f"{split}_accuracy_{activation}_final"] == pytest.approx(expected, abs=1e-6), (split,
+                                                                                                          activation)
 
 
 def test_run_json_records_the_backend_that_ran(tiny_config, tmp_path):
     run, _, _ = run_tiny(tiny_config("t_max=0.1", "machine.backend=torch"), tmp_path)
     assert run.machine.hparams.backend == "torch"
     info = json.loads((tmp_path / "run" / "run.json").read_text())
-    choice = run.machine.backend_choice
-    assert (info["backend"], info["backend_reason"]) == (choice.name, choice.reason)
-    assert info["backend"] in ("torch", "native") and info["backend_reason"]
+    assert (info["backend"], info["backend_reason"]) == ("torch", "requested")
     assert info["config"]["machine"]["backend"] == "torch"
