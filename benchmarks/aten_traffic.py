@@ -79,10 +79,10 @@ class TrafficCounter(TorchDispatchMode):
         return out
 
 
-def step_ops(machine: bench.ThermalMachine) -> list[OpCount]:
+def step_ops(machine: bench.Simulation) -> list[OpCount]:
     """The ops of one MD step of the eager GPU path (forces, then a capturable update)."""
     optimizer = machine.make_optimizer(capturable=True)
-    machine.integrate(2, optimizer)
+    machine.advance(2)
     machine.invalidate_forces()
     counter = TrafficCounter()
     with mock.patch.object(walls, "CPU_CHUNK", walls.DEVICE_CHUNK), counter:
@@ -91,7 +91,7 @@ def step_ops(machine: bench.ThermalMachine) -> list[OpCount]:
     return counter.ops
 
 
-def eager_machine(replicas: int, N: int, M: int, L: int) -> bench.ThermalMachine:
+def eager_machine(replicas: int, N: int, M: int, L: int) -> bench.Simulation:
     """A CPU machine of the torch backend at a shape, on the benchmark's MNIST images."""
-    return bench.make_machine(bench.parse_args(f"--M {M} --N {N} --L {L} --replicas {replicas} --device cpu "
+    return bench.make_simulation(bench.parse_args(f"--M {M} --N {N} --L {L} --replicas {replicas} --device cpu "
                                                "--backend torch".split()))

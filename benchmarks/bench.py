@@ -3,8 +3,7 @@
 Prints the CPU (model and vector instruction set), the backend, and MD steps/s for
   (a) the naive baseline: one torch.nn model per replica, ``loss.backward()``, a Python BAOA
       step with boolean-mask wall reflection (what one writes without thinking about speed);
-  (b) the project's integrator outside Lightning (``ThermalMachine.integrate`` with a
-      standalone ``make_optimizer()``);
+  (b) the project's integrator outside Lightning (``Simulation.advance``);
   (c) the full ``train.py`` path (``build_run``/``execute`` on a composed config, sparse
       measurements), timed from the start of training to the last chunk;
 the ratios (b)/(a) and (c)/(b), both timed alike (one run of as many steps), the memory held
@@ -35,9 +34,9 @@ from torch import Tensor, nn
 from tdlm_lightning.data import BinaryMnist, load_binary_mnist
 from tdlm_lightning.kernels.backend import BACKENDS
 from tdlm_lightning.kernels.build import cpu_description
-from tdlm_lightning.lightning.cuda_graph import WARMUP_STEPS, GraphedSteps
-from tdlm_lightning.lightning.machine import WALLS, ThermalMachine
 from tdlm_lightning.physics.state import DTYPES, TdlmState
+from tdlm_lightning.simulation import WALLS, Simulation
+from tdlm_lightning.simulation.cuda_graph import WARMUP_STEPS, GraphedSteps
 from tdlm_lightning.train import CONF_DIR
 
 import roofline
@@ -125,32 +124,33 @@ def naive_step(models: list[NaiveReplica], velocities: list[list[Tensor]], image
                         v.mul_(damping).add_(torch.randn_like(v), alpha=std)
 
 
-def bench_naive(machine: ThermalMachine, steps: int) -> float:
-    """Seconds per MD step of the naive baseline on the machine's state."""
-    models = [NaiveReplica(machine.state, a).to(machine.S.device) for a in range(machine.n_total)]
+def bench_naive(simulation: Simulation, steps: int) -> float:
+    """Seconds per MD step of the naive baseline on the simulation's state."""
+    tensors = simulation.tensors
+    models = [NaiveReplica(simulation.state, a).to(tensors.S.device) for a in range(simulation.n_total)]
     velocities = [[torch.zeros_like(p) for p in m.parameters()] for m in models]
-    naive_step(models, velocities, machine.images, machine.labels)  # warm-up
-    return timed(lambda: [naive_step(models, velocities, machine.images, machine.labels) for _ in range(steps)],
-                 machine.S.device) / steps
+    naive_step(models, velocities, tensors.images, tensors.labels)  # warm-up
+    return timed(lambda: [naive_step(models, velocities, tensors.images, tensors.labels) for _ in range(steps)],
+                 tensors.S.device) / steps
 
 
 # --------------------------------------------------------------------- (b) the integrator
-def make_machine(args: argparse.Namespace) -> ThermalMachine:
-    machine = ThermalMachine(width=args.N, depth=args.L, n_train=args.M, n_samples=args.replicas, dt=DT,
-                             temperature=TEMPERATURE, friction=FRICTION, dtype=args.dtype, t_max=DT,
-                             backend=args.backend)
-    machine.to(args.device)
-    machine.set_boundaries(benchmark_data(args))
+def make_simulation(args: argparse.Namespace) -> Simulation:
+    """The benchmark's simulation on its device, with its boundaries (no optimizer yet)."""
+    simulation = Simulation(width=args.N, depth=args.L, n_train=args.M, n_samples=args.replicas, dt=DT,
+                            temperature=TEMPERATURE, friction=FRICTION, dtype=args.dtype, t_max=DT,
+                            backend=args.backend)
+    simulation.to(args.device)
+    simulation.set_boundaries(benchmark_data(args))
     if args.cuda_graph_steps:
-        machine.graphed_steps = GraphedSteps(args.cuda_graph_steps)
-    return machine
+        simulation.graphed_steps = GraphedSteps(args.cuda_graph_steps)
+    return simulation
 
 
-def held_memory(machine: ThermalMachine, optimizer: torch.optim.Optimizer) -> dict[str, int]:
+def held_memory(simulation: Simulation) -> dict[str, int]:
     """Bytes of every distinct storage the MD loop holds, by kind: state, velocity, force, the rest."""
-    forces = machine.force_field()
-    kinds = {"state": list(machine.state), "velocity": [optimizer.state[p]["velocity"] for p in machine.parameters()],
-             "force": list(forces.grads)}
+    forces = simulation.force_field()
+    kinds = {"state": list(simulation.state), "velocity": list(simulation.velocities()), "force": list(forces.grads)}
     seen = {t.untyped_storage().data_ptr() for ts in kinds.values() for t in ts}
     other = [v for v in vars(forces).values() if isinstance(v, Tensor) and v.untyped_storage().data_ptr() not in seen]
     kinds["temporaries and image forms"] = other
@@ -165,13 +165,13 @@ def held_memory(machine: ThermalMachine, optimizer: torch.optim.Optimizer) -> di
 class _ChunkTimer(L.Callback):
     """Wall time and MD steps from the start of training to the end of the last chunk."""
 
-    def on_train_start(self, trainer: L.Trainer, pl_module: ThermalMachine) -> None:
-        self.start, self.first_step = time.perf_counter(), pl_module.md_step
+    def on_train_start(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
+        self.start, self.first_step = time.perf_counter(), pl_module.simulation.md_step
         self.end, self.last_step = self.start, self.first_step
 
-    def on_train_batch_end(self, trainer: L.Trainer, pl_module: ThermalMachine, *args: Any) -> None:
-        _sync(pl_module.S.device)
-        self.end, self.last_step = time.perf_counter(), pl_module.md_step
+    def on_train_batch_end(self, trainer: L.Trainer, pl_module: L.LightningModule, *args: Any) -> None:
+        _sync(pl_module.device)
+        self.end, self.last_step = time.perf_counter(), pl_module.simulation.md_step
 
 
 def bench_train_path(args: argparse.Namespace, steps: int) -> float:
@@ -249,23 +249,24 @@ def main(argv: list[str] | None = None) -> dict[str, float]:
         rows = scaling.main(args, args.figure, f"{cpu_description()}, {torch.get_num_threads()} threads, L={args.L}")
         return {"scaling_rows": len(rows)}
     torch.manual_seed(0)
-    machine = make_machine(args)
-    R = machine.n_total
-    n_dof = sum(t.numel() for t in machine.state) // R
+    simulation = make_simulation(args)
+    R = simulation.n_total
+    n_dof = sum(t.numel() for t in simulation.state) // R
     print(f"CPU: {cpu_description()}; torch {torch.__version__}, {torch.get_num_threads()} threads")
     print(f"config: M={args.M} N={args.N} L={args.L} replicas={R} {args.dtype} on {args.device}; {n_dof} degrees "
-          f"of freedom per replica; {args.images} images; backend {machine.backend_choice.name} "
-          f"({machine.backend_choice.reason}); first layer: {machine.force_paths()['first_layer_path']}")
-    optimizer = machine.make_optimizer()
+          f"of freedom per replica; {args.images} images; backend {simulation.backend_choice.name} "
+          f"({simulation.backend_choice.reason}); first layer: {simulation.force_paths()['first_layer_path']}")
+    optimizer = simulation.make_optimizer()
     print(f"update: {'compiled' if optimizer.fused else 'torch'} step, {optimizer.noise_stream} noise")
-    graph = machine.graphed_steps
-    machine.integrate(20 + (0 if graph is None else WARMUP_STEPS + graph.steps), optimizer)  # warm-up
-    results = {"b": timed(lambda: machine.integrate(args.steps, optimizer), machine.S.device) / args.steps}
+    graph = simulation.graphed_steps
+    simulation.advance(20 + (0 if graph is None else WARMUP_STEPS + graph.steps))  # warm-up
+    device = simulation.tensors.S.device
+    results = {"b": timed(lambda: simulation.advance(args.steps), device) / args.steps}
     if graph is not None:
         print(f"CUDA graph of {graph.steps} MD steps in (b): "
               + (f"not used ({graph.problem})" if graph.problem else f"{graph.captures} capture(s), checked"))
     if "a" not in skip:
-        results["a"] = bench_naive(make_machine(args), args.naive_steps)
+        results["a"] = bench_naive(make_simulation(args), args.naive_steps)
     if "c" not in skip:
         results["c"] = bench_train_path(args, args.steps)
     labels = {"a": "(a) naive autograd loop", "b": "(b) integrator, no Lightning", "c": "(c) train.py path"}
@@ -277,18 +278,18 @@ def main(argv: list[str] | None = None) -> dict[str, float]:
         print(f"(b)/(a) = {results['a'] / results['b']:.1f}x")
     if "c" in results:
         print(f"(c)/(b) = {results['b'] / results['c']:.3f}")
-    held = held_memory(machine, optimizer)
+    held = held_memory(simulation)
     floor = held["state"] + held["velocity"] + held["force"]
     print(f"memory held by the MD loop per replica: {sum(held.values()) / R / 1e6:.3f} MB = "
           f"{sum(held.values()) / floor:.2f} x state+velocity+force; "
           + ", ".join(f"{kind} {n / R / 1e6:.3f} MB" for kind, n in held.items()))
     results["memory_vs_floor"] = sum(held.values()) / floor
     if "r" not in skip:
-        if machine.backend_choice.native:
-            fractions = roofline.report(machine, optimizer, results["b"])
+        if simulation.backend_choice.native:
+            fractions = roofline.report(simulation, optimizer, results["b"])
             results.update({f"roofline {name}": value for name, value in fractions.items()})
         else:
-            print(f"roofline: counted for the compiled CPU kernels only (backend {machine.backend_choice.name})")
+            print(f"roofline: counted for the compiled CPU kernels only (backend {simulation.backend_choice.name})")
     return results
 
 

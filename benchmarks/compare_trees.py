@@ -1,12 +1,12 @@
-"""Time `integrate` in this tree and in another checkout, alternating, and print the ratio.
+"""Time the MD steps in this tree and in another checkout, alternating, and print the ratio.
 
     git worktree add /tmp/base <commit>
     python benchmarks/compare_trees.py --baseline /tmp/base [--rounds 4] [--M 200 --replicas 2 --steps 600]
     python benchmarks/compare_trees.py --baseline /tmp/base --table [--rounds 2]
 
 Each round runs one fresh process per tree (baseline first), which builds the benchmark's
-machine (`make_machine` of the tree's benchmark, seed 0), integrates 20 warm-up steps and then
-`--steps` steps three times, and reports the best wall and main-thread CPU time per step.
+simulation (`make_simulation` of the tree's benchmark, `make_machine` in older trees; seed 0),
+integrates 20 warm-up steps and then `--steps` steps three times, and reports the best wall and main-thread CPU time per step.
 With ``--table`` each process does so for every shape of the scaling table (`scaling.py`: M,
 N, the replicas and the dtype varied one at a time), with as many steps as fill about half a
 second, and the ratio is printed per shape. With one thread the main thread's CPU time leaves
@@ -34,25 +34,31 @@ MEASURE = """
 import json, os, sys, time, torch
 sys.path.append(os.path.join(os.environ["PYTHONPATH"], "benchmarks"))
 try:
-    from bench import make_machine, parse_args
+    import bench
 except ImportError:
-    from tdlm_lightning.bench import make_machine, parse_args
+    from tdlm_lightning import bench
 for run in json.loads(sys.argv[1]):
-    args = parse_args(run["argv"])
+    args = bench.parse_args(run["argv"])
     torch.set_num_threads(args.threads or 1)
     torch.manual_seed(0)
-    machine = make_machine(args)
-    optimizer = machine.make_optimizer()
-    machine.integrate(2 if run["seconds"] else 20, optimizer)
+    if hasattr(bench, "make_simulation"):
+        simulation = bench.make_simulation(args)
+        simulation.make_optimizer()
+        advance = simulation.advance
+    else:  # a tree from before the Simulation: the machine's integrate with its optimizer
+        machine = bench.make_machine(args)
+        optimizer = machine.make_optimizer()
+        advance = lambda n: machine.integrate(n, optimizer)
+    advance(2 if run["seconds"] else 20)
     steps = args.steps
     if run["seconds"]:  # as many steps as fill that time
         start = time.perf_counter()
-        machine.integrate(2, optimizer)
+        advance(2)
         steps = max(2, int(run["seconds"] / max((time.perf_counter() - start) / 2, 1e-6)))
     wall = cpu = float("inf")
     for _ in range(3):
         start, start_cpu = time.perf_counter(), time.thread_time()
-        machine.integrate(steps, optimizer)
+        advance(steps)
         wall, cpu = min(wall, time.perf_counter() - start), min(cpu, time.thread_time() - start_cpu)
     print(json.dumps({"wall_us": 1e6 * wall / steps, "cpu_us": 1e6 * cpu / steps}), flush=True)
 """

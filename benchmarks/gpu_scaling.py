@@ -3,7 +3,7 @@
     python benchmarks/gpu_scaling.py [--replicas 16 40 80 160 600] [--backends triton torch] [--cuda-graph]
         [--graph-steps 100] [--steps 300] [--train-path] [--out gpu_scaling.json] [--cpu-dry-run]
 
-Times ``ThermalMachine.integrate`` (forces + LangevinOptimizer, outside Lightning) at the paper's
+Times ``Simulation.advance`` (forces + LangevinOptimizer, outside Lightning) at the paper's
 Fig. 3 shape (M = 2000, N = 10, L = 10, float32 state, the embedded 0/1 images) for each replica
 count and backend: ``triton`` (the fused step) and ``torch`` (the eager path). With
 ``--cuda-graph`` every row times eager steps first and then, on the same machine, blocks of
@@ -30,34 +30,34 @@ import torch
 
 import bench
 import step_traffic
-from tdlm_lightning.lightning.cuda_graph import WARMUP_STEPS, GraphedSteps
+from tdlm_lightning.simulation.cuda_graph import WARMUP_STEPS, GraphedSteps
 
 FIG3_SHAPE = dict(M=2000, N=10, L=10)
 DRY_SHAPE = dict(M=64, N=4, L=3)
 FIG3_REPLICAS = 160
 
 
-def make(shape: dict, replicas: int, backend: str, device: str, graph_steps: int = 0) -> bench.ThermalMachine:
-    return bench.make_machine(bench.parse_args(
+def make(shape: dict, replicas: int, backend: str, device: str, graph_steps: int = 0) -> bench.Simulation:
+    return bench.make_simulation(bench.parse_args(
         f"--M {shape['M']} --N {shape['N']} --L {shape['L']} --replicas {replicas} --device {device} "
         f"--backend {backend} --cuda-graph-steps {graph_steps}".split()))
 
 
-def steady_rate(machine: bench.ThermalMachine, steps: int, graph_steps: int, warmup: int) -> tuple[float, str]:
+def steady_rate(machine: bench.Simulation, steps: int, graph_steps: int, warmup: int) -> tuple[float, str]:
     """Steady-state MD steps per second (after a warm-up and, when graphed, the capture), and which path ran."""
     optimizer = machine.make_optimizer()
     machine.graphed_steps = GraphedSteps(graph_steps) if graph_steps else None
-    machine.integrate(warmup + (WARMUP_STEPS + graph_steps if graph_steps else 0), optimizer)
+    machine.advance(warmup + (WARMUP_STEPS + graph_steps if graph_steps else 0))
     graph = machine.graphed_steps
     path = "fused" if optimizer.fused else "eager"
     if graph is not None:
         path = f"eager ({graph.problem})" if graph.problem else f"cuda graph of {graph_steps} steps"
-    seconds = bench.timed(lambda: machine.integrate(steps, optimizer), machine.S.device)
+    seconds = bench.timed(lambda: machine.advance(steps), machine.tensors.S.device)
     machine.graphed_steps = None
     return steps / seconds, path
 
 
-def first_layer(machine: bench.ThermalMachine) -> tuple[str, int]:
+def first_layer(machine: bench.Simulation) -> tuple[str, int]:
     """How the machine's first layer runs (split bf16 or fp32 GEMMs) and over how many pixels."""
     first = getattr(machine.force_field(), "first", None)
     if type(first).__name__ == "SplitFirstLayer":
@@ -66,7 +66,7 @@ def first_layer(machine: bench.ThermalMachine) -> tuple[str, int]:
     return "fp32", step_traffic.PIXELS if varying is None else varying.numel()
 
 
-def model_kernels(machine: bench.ThermalMachine, backend: str, shape: dict, replicas: int) -> list:
+def model_kernels(machine: bench.Simulation, backend: str, shape: dict, replicas: int) -> list:
     """The model's kernels of one step of this machine: the fused path's, or the eager path counted on it."""
     if backend == "torch":
         return step_traffic.eager_kernels(machine)
@@ -100,7 +100,7 @@ def train_path_row(backend: str, replicas: int, args: argparse.Namespace, gpu: s
     shape = args.shape
     bench_args = bench.parse_args(f"--M {shape['M']} --N {shape['N']} --L {shape['L']} --replicas {replicas} --device "
                                   f"{args.device} --backend {backend} --cuda-graph-steps {graph_steps}".split())
-    machine = bench.make_machine(bench_args)
+    machine = bench.make_simulation(bench_args)
     kernels = model_kernels(machine, backend, shape, replicas)
     del machine
     rate = 1 / bench.bench_train_path(bench_args, args.steps)

@@ -3,7 +3,7 @@
     python benchmarks/kernel_timings.py [--replicas 160] [--steps 50] [--warps default 4 8]
         [--out kernel_timings.json] [--cpu-dry-run]
 
-Runs `--steps` MD steps of ``ThermalMachine.integrate`` on the triton backend at the Fig. 3
+Runs `--steps` MD steps of ``Simulation.advance`` on the triton backend at the Fig. 3
 shape (M = 2000, N = 10, L = 10, float32) under ``torch.profiler``, which reads each kernel's
 device time from CUPTI, and sorts the kernels into the model's (`step_traffic.fused_kernels`,
 K1 .. K8) by name: the fields and weight-gradient GEMMs (K1, K5; cuBLAS GEMMs count as K1+K5),
@@ -64,15 +64,15 @@ def forced_warps(warps: int | None):
         yield
 
 
-def profile_steps(machine: bench.ThermalMachine, steps: int, warps: int | None, warmup: int) -> dict[str, float]:
+def profile_steps(machine: bench.Simulation, steps: int, warps: int | None, warmup: int) -> dict[str, float]:
     """Seconds per MD step of each kernel (on CPU: of each operator that stands for one), by name."""
-    optimizer = machine.make_optimizer()
-    cuda = machine.S.device.type == "cuda"
+    machine.make_optimizer()
+    cuda = machine.tensors.S.device.type == "cuda"
     with forced_warps(warps):
-        machine.integrate(warmup, optimizer)  # compiles what the warps setting needs
+        machine.advance(warmup)  # compiles what the warps setting needs
         activities = [ProfilerActivity.CPU] + ([ProfilerActivity.CUDA] if cuda else [])
         with profile(activities=activities) as prof:
-            machine.integrate(steps, optimizer)
+            machine.advance(steps)
             if cuda:
                 torch.cuda.synchronize()
     times = {}

@@ -123,7 +123,7 @@ def kernel_times(machine: Any, optimizer: torch.optim.Optimizer, repeats: int) -
                  True), repeats, calls)}
     times["first layer"] = max(times["forces"] - times["layer kernel"], 0.0)
     hyper = parse(optimizer.param_groups[0])
-    flat = torch.cat([p.detach().reshape(-1) for p in machine.parameters()])
+    flat = torch.cat([p.detach().reshape(-1) for p in machine.state])
     x, v, grad = flat.clone(), torch.zeros_like(flat), torch.zeros_like(flat)
     times["update"] = best_time(lambda: fused.langevin_step_(
         x, v, grad, scheme=hyper.scheme, kick=hyper.kick, drift=hyper.drift, damping=hyper.damping,
@@ -141,11 +141,11 @@ def fraction(work: Work, seconds: float, limits: Limits) -> tuple[float, str]:
 def report(machine: Any, optimizer: torch.optim.Optimizer, step_seconds: float, repeats: int = 5,
            limits: Limits | None = None) -> dict[str, float]:
     """Print the roofline table (the kernels and the whole step) and return each achieved fraction."""
-    limits = limits or measure_limits(machine.S.dtype, repeats)
+    limits = limits or measure_limits(machine.tensors.S.dtype, repeats)
     work, times = step_work(machine), kernel_times(machine, optimizer, repeats)
     work["whole step"] = combined(work["forces"], work["update"])
     times["whole step"] = step_seconds
-    print(f"roofline: matrix product {limits.ops_per_s / 1e9:.1f} G op/s ({str(machine.S.dtype)[6:]}), copy "
+    print(f"roofline: matrix product {limits.ops_per_s / 1e9:.1f} G op/s ({str(machine.tensors.S.dtype)[6:]}), copy "
           f"{limits.bytes_per_s / 1e9:.1f} GB/s ({torch.get_num_threads()} threads; an FMA counts two operations)")
     print(f"  {'kernel':14s} {'us/step':>9s} {'M op':>9s} {'MB':>8s} {'G op/s':>8s} {'GB/s':>7s}  binding  achieved")
     fractions = {}

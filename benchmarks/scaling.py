@@ -2,7 +2,7 @@
 
 From the benchmark shape (M = 2000, N = 10, L = 10, 8 replicas) one axis at a time: M = 200 ..
 2000 images, width N = 10 .. 100, 2 .. 32 replicas, each in float32 and float64. Each row is
-`ThermalMachine.integrate` with a standalone optimizer (path (b) of the benchmark): MD steps/s,
+`Simulation.advance` (path (b) of the benchmark): MD steps/s,
 replica-steps/s, the time per replica-step and per degree of freedom, and the memory the MD
 loop holds per replica. A job's time is about its MD steps over the steps/s of its shape (the
 cost per degree of freedom and replica is nearly flat past a few hundred images; N enters
@@ -59,20 +59,21 @@ def measure(args: argparse.Namespace, shape: dict[str, Any]) -> Row:
     """Steps/s and memory of one shape (the benchmark's machine, seed 0), timed for MIN_SECONDS."""
     import torch
 
-    from bench import held_memory, make_machine
+    from bench import held_memory, make_simulation
 
     torch.manual_seed(0)
-    machine = make_machine(argparse.Namespace(**{**vars(args), **shape}))
-    optimizer = machine.make_optimizer()
-    machine.integrate(2, optimizer)  # warm-up
-    steps, start = 0, time.perf_counter()
-    while steps < MIN_STEPS or time.perf_counter() - start < MIN_SECONDS:
-        machine.integrate(1, optimizer)
+    machine = make_simulation(argparse.Namespace(**{**vars(args), **shape}))
+    machine.make_optimizer()
+    machine.advance(2)  # warm-up
+    clock = time.thread_time if torch.get_num_threads() == 1 else time.perf_counter  # one thread: its CPU time
+    steps, start = 0, clock()
+    while steps < MIN_STEPS or clock() - start < MIN_SECONDS:
+        machine.advance(1)
         steps += 1
-    seconds = (time.perf_counter() - start) / steps
+    seconds = (clock() - start) / steps
     R = machine.n_total
     dof = sum(t.numel() for t in machine.state) // R
-    held = sum(held_memory(machine, optimizer).values())
+    held = sum(held_memory(machine).values())
     return Row(shape["M"], shape["N"], R, shape["dtype"], dof, 1 / seconds, held / R / 1e6)
 
 
@@ -89,12 +90,10 @@ def line(r: Row) -> str:
 
 def draw(rows: list[Row], path: Path, title: str) -> None:
     """Time per replica-step against each axis (the others at the base shape), both dtypes."""
-    import matplotlib
+    from matplotlib.figure import Figure
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, axes = plt.subplots(1, len(AXES), figsize=(4 * len(AXES), 3.6), sharey=True)
+    fig = Figure(figsize=(4 * len(AXES), 3.6))
+    axes = fig.subplots(1, len(AXES), sharey=True)
     for ax, (axis, values) in zip(axes, AXES.items()):
         for dtype, marker in zip(DTYPES, "os"):
             along = sorted((r for r in rows if r.dtype == dtype
@@ -105,6 +104,7 @@ def draw(rows: list[Row], path: Path, title: str) -> None:
         ax.set_xscale("log")
         ax.set_yscale("log")
         ax.set_xticks(values, [str(v) for v in values])
+        ax.set_xticks([], minor=True)  # the log axis' minor labels would overlap the values'
         ax.set_xlabel({"M": "images M", "N": "width N", "replicas": "replicas"}[axis])
         ax.grid(True, which="both", alpha=0.3)
     axes[0].set_ylabel("us per replica-step")
@@ -113,7 +113,6 @@ def draw(rows: list[Row], path: Path, title: str) -> None:
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=120)
-    plt.close(fig)
 
 
 def main(args: argparse.Namespace, figure: Path | None, title: str) -> list[Row]:

@@ -217,7 +217,7 @@ def fused_kernels(replicas: int, N: int, M: int, L: int, first_layer: str = "spl
     ]
 
 
-def eager_kernels(machine: bench.ThermalMachine) -> list[Kernel]:
+def eager_kernels(machine: bench.Simulation) -> list[Kernel]:
     """The eager GPU path's kernels of one MD step, as `aten_traffic` counts them."""
     return [Kernel("eager", op.name, op.read, op.written, fma=op.fma, fp32_ops=op.ops)
             for op in aten_traffic.step_ops(machine)]

@@ -33,23 +33,25 @@ from tdlm_lightning.data.mnist import TdlmDataModule
 from tdlm_lightning.data.scenarios import datamodule_for
 from tdlm_lightning.io.atomic import atomic_write_text, remove_leftovers
 from tdlm_lightning.io.checkpoint_file import CheckpointError, read_checkpoint, resume_point, ways_back
-from tdlm_lightning.io.run_dir import TENSORBOARD, RunDir
+from tdlm_lightning.io.run_dir import BEFORE_SPAWN_CHECKPOINT, TENSORBOARD, RunDir
 from tdlm_lightning.io.run_lock import RunDirBusy, RunDirLock
 from tdlm_lightning.io.tensorboard_layout import write_aging_layout
-from tdlm_lightning.lightning.callbacks.checkpointing import MdCheckpoint, RunInterrupted
-from tdlm_lightning.lightning.callbacks.correlations import CorrelationMonitor
-from tdlm_lightning.lightning.callbacks.figures import RunFigures
-from tdlm_lightning.lightning.callbacks.guard import DivergenceGuard
+from tdlm_lightning.lightning.callbacks.checkpointing import AtomicCheckpointIO, MdCheckpoint, RunInterrupted
 from tdlm_lightning.lightning.callbacks.progress import MdProgressBar
-from tdlm_lightning.lightning.callbacks.recorder import RunRecorder
-from tdlm_lightning.lightning.callbacks.replicas import ReplicaSpawner
-from tdlm_lightning.lightning.callbacks.teacher_overlap import TeacherOverlapMonitor
-from tdlm_lightning.lightning.callbacks.training_monitor import TrainingMonitor
-from tdlm_lightning.lightning.cuda_graph import GraphedSteps
+from tdlm_lightning.lightning.callbacks.reporting import Reporting
 from tdlm_lightning.lightning.hparams import log_run_hparams
 from tdlm_lightning.lightning.machine import ThermalMachine
-from tdlm_lightning.lightning.sharding import check_devices
 from tdlm_lightning.lightning.strategy import ReplicaShards
+from tdlm_lightning.simulation import Reporter, Simulation
+from tdlm_lightning.simulation.cuda_graph import GraphedSteps
+from tdlm_lightning.simulation.reporters.correlations import CorrelationMonitor
+from tdlm_lightning.simulation.reporters.figures import RunFigures
+from tdlm_lightning.simulation.reporters.guard import DivergenceGuard
+from tdlm_lightning.simulation.reporters.recorder import RunRecorder
+from tdlm_lightning.simulation.reporters.spawner import ReplicaSpawner
+from tdlm_lightning.simulation.reporters.teacher_overlap import TeacherOverlapMonitor
+from tdlm_lightning.simulation.reporters.training_monitor import TrainingMonitor
+from tdlm_lightning.simulation.sharding import check_devices
 from tdlm_lightning.physics.state import DTYPES
 
 log = logging.getLogger(__name__)
@@ -69,6 +71,10 @@ class Run:
     ckpt_path: Path | None
     steps: RunSteps
     lock: RunDirLock | None = None  # the run directory's, held until `execute` ends (rank 0)
+
+    @property
+    def simulation(self) -> Simulation:
+        return self.machine.simulation
 
 
 # Bytes per state element held at once: position, velocity, force, noise and force temporaries.
@@ -107,24 +113,29 @@ def prepare_config(cfg: DictConfig) -> RunSettings:
     return settings
 
 
-def observers(cfg: DictConfig, steps: RunSteps, recorder: RunRecorder, checkpoint: MdCheckpoint) -> list[L.Callback]:
-    """The measuring callbacks in the order they must run at a shared step.
-
-    The spawner runs before the correlation monitor, so that at t_w the snapshot and the t = 0
-    overlaps are taken of the freshly spawned replicas.
-    """
-    obs = cfg.observe
-    callbacks: list[L.Callback] = [TrainingMonitor(recorder, obs.points_per_decade)]
+def observers(cfg: DictConfig, steps: RunSteps, simulation: Simulation, recorder: RunRecorder,
+              checkpoint: MdCheckpoint) -> list[Reporter]:
+    """The run's reporters in the order they must run at a shared step: the spawner before the
+    correlations (at t_w the snapshot and the t = 0 overlaps are of the fresh replicas), the
+    recorder after every measurement (it writes what they recorded), the guard before the
+    checkpoint (a bad state never overwrites the last good one) and the checkpoint last (the
+    files are never behind it)."""
+    obs, total = cfg.observe, simulation.total_steps
+    reporters: list[Reporter] = [TrainingMonitor(recorder, total, obs.points_per_decade)]
     if steps.spawn is not None:
-        callbacks.append(ReplicaSpawner(cfg.replicas.n_replicas, steps.spawn, checkpoint, recorder,
-                                        cfg.replicas.velocities))
+        reporters.append(ReplicaSpawner(simulation, cfg.replicas.n_replicas, steps.spawn, recorder,
+                                        cfg.replicas.velocities, lambda: checkpoint.save(BEFORE_SPAWN_CHECKPOINT)))
     if steps.waiting:
-        callbacks.append(CorrelationMonitor(recorder, obs.points_per_decade, steps.waiting, spawn_t_w=steps.spawn_t_w,
-                                            overlap_steps=steps.overlaps, test_overlaps=obs.test_overlaps))
+        reporters.append(CorrelationMonitor(recorder, total, obs.points_per_decade, steps.waiting,
+                                            spawn_t_w=steps.spawn_t_w, overlap_steps=steps.overlaps,
+                                            test_overlaps=obs.test_overlaps))
     if cfg.data.kind == "teacher":
-        callbacks.append(TeacherOverlapMonitor(recorder, obs.points_per_decade, steps.waiting))
-    callbacks.append(RunFigures(recorder, spawn_t_w=steps.spawn_t_w))
-    return callbacks
+        reporters.append(TeacherOverlapMonitor(recorder, total, obs.points_per_decade, steps.waiting))
+    reporters += [RunFigures(recorder, total, steps.spawn_t_w, recorder.loggers), recorder]
+    if cfg.guard.enabled:
+        reporters.append(DivergenceGuard(cfg.guard.kinetic_temperature_max, cfg.guard.kinetic_temperature_min,
+                                         cfg.guard.window))
+    return [*reporters, checkpoint]
 
 
 def resolve_checkpoint(ckpt_path: str | None, run_dir: Path) -> tuple[Path, dict[str, Any]] | None:
@@ -149,10 +160,10 @@ def resolve_checkpoint(ckpt_path: str | None, run_dir: Path) -> tuple[Path, dict
         raise CheckpointError(path, error.problem, ways_back(path.parent, besides=path)) from None
 
 
-def check_resumable(path: Path, checkpoint: dict[str, Any], machine: ThermalMachine, devices: int) -> None:
+def check_resumable(path: Path, checkpoint: dict[str, Any], simulation: Simulation, devices: int) -> None:
     """Refuse, before any compute, a checkpoint of other settings or another trainer.devices."""
     try:
-        machine.check_settings(checkpoint)
+        simulation.check_settings(checkpoint.get("hyper_parameters", {}))
         check_devices(checkpoint, devices)
     except ValueError as error:
         raise CheckpointError(path, str(error), "give the overrides it was made with (its run's "
@@ -214,38 +225,35 @@ def _build(cfg: DictConfig, run_dir: Path, prepared: RunSettings, lock: RunDirLo
     protocol = prepared.steps.protocol  # a constant kT keeps the machine's hyperparameters as they were
     datamodule = datamodule_for(prepared.data, n_input=m.n_input, n_output=m.n_output, depth=m.depth,
                                 width=m.width, seed=cfg.seed, dtype=DTYPES[m.dtype])
-    machine = ThermalMachine(
+    simulation = Simulation(
         width=m.width, depth=m.depth, n_train=d.n_train, n_input=m.n_input, n_output=m.n_output,
         n_samples=rep.n_samples, dt=dyn.dt, temperature=dyn.temperature, friction=dyn.friction, mass=dyn.mass,
         scheme=dyn.scheme, init_velocity=dyn.init_velocity, forces=m.forces, t_max=cfg.t_max, dtype=m.dtype,
         seed=cfg.seed, backend=m.backend, schedule=None if protocol.constant else protocol.as_dict(),
     )
     if resume is not None:
-        check_resumable(*resume, machine, cfg.trainer.devices)
+        check_resumable(*resume, simulation, cfg.trainer.devices)
     if cfg.trainer.cuda_graph_steps:
-        machine.graphed_steps = GraphedSteps(cfg.trainer.cuda_graph_steps)
-    recorder = RunRecorder(run_dir)
-    checkpoint = MdCheckpoint(run_dir, cfg.checkpoint.every_steps, cfg.checkpoint.on_signal)
-    callbacks = observers(cfg, prepared.steps, recorder, checkpoint)
-    if cfg.trainer.enable_progress_bar:
-        callbacks.append(MdProgressBar(recorder))
-    callbacks.append(recorder)  # after the observers: it flushes what they recorded
-    if cfg.guard.enabled:  # before the checkpoint: a bad state never overwrites the last good one
-        callbacks.append(DivergenceGuard(cfg.guard.kinetic_temperature_max, cfg.guard.kinetic_temperature_min,
-                                         cfg.guard.window))
-    callbacks.append(checkpoint)  # last: files on disk are never behind the checkpoint
+        simulation.graphed_steps = GraphedSteps(cfg.trainer.cuda_graph_steps)
     loggers = [TensorBoardLogger(save_dir=str(run_dir), name=TENSORBOARD, version="", default_hp_metric=False)] \
         if cfg.logger.tensorboard else []
+    recorder = RunRecorder(run_dir, loggers)
+    checkpoint = MdCheckpoint(simulation, run_dir, cfg.checkpoint.every_steps, cfg.checkpoint.on_signal)
+    machine = ThermalMachine(simulation, observers(cfg, prepared.steps, simulation, recorder, checkpoint))
+    callbacks: list[L.Callback] = [Reporting()]  # the reporters, in the order `observers` lists them
+    if cfg.trainer.enable_progress_bar:
+        callbacks.append(MdProgressBar(recorder))
+    callbacks.append(checkpoint)  # its signal handlers and its entries in every checkpoint
     trainer = L.Trainer(
         accelerator=cfg.trainer.accelerator, devices=cfg.trainer.devices, logger=loggers or False,
         strategy=ReplicaShards() if cfg.trainer.devices > 1 else "auto", use_distributed_sampler=False,
-        callbacks=callbacks, max_epochs=1, max_steps=-1, limit_val_batches=0, num_sanity_val_steps=0,
+        callbacks=callbacks, plugins=[AtomicCheckpointIO()], max_epochs=1, max_steps=-1, limit_val_batches=0, num_sanity_val_steps=0,
         enable_checkpointing=False, enable_progress_bar=cfg.trainer.enable_progress_bar,
         enable_model_summary=False, deterministic=True, default_root_dir=str(run_dir),
         **prepared.trainer.options,
     )
     info = {"config": OmegaConf.to_container(cfg, resolve=True), "storage_ratio": prepared.storage_ratio,
-            "alpha": d.n_train / m.width, "n_steps": machine.total_steps}
+            "alpha": d.n_train / m.width, "n_steps": simulation.total_steps}
     if rank_zero_only.rank == 0:  # of the processes sharing a run (trainer.devices), rank 0 alone writes
         atomic_write_text(RunDir(run_dir).run_info, json.dumps(info, indent=2))
         if loggers:  # the aging curves of every t_w on one chart, in the Custom Scalars tab
@@ -271,16 +279,17 @@ def _execute(run: Run) -> dict[str, Any]:
         log.info("resuming from %s", run.ckpt_path)
     run.trainer.fit(run.machine, datamodule=run.datamodule, ckpt_path=run.ckpt_path)
     seconds = time.perf_counter() - started
+    simulation = run.simulation
     if run.checkpoint.signal_received is not None:
-        raise RunInterrupted(f"signal {run.checkpoint.signal_received} at MD step {run.machine.md_step}: "
+        raise RunInterrupted(f"signal {run.checkpoint.signal_received} at MD step {simulation.md_step}: "
                              f"checkpoint saved to {run.checkpoint.path}; resume with ckpt_path=last "
                              f"and hydra.run.dir={run.run_dir}")
     summary = {
-        "md_steps": run.machine.md_step,
-        "time": run.machine.time,
+        "md_steps": simulation.md_step,
+        "time": simulation.time,
         "wall_seconds": seconds,
         # Steps integrated by this process: a resumed run started at the checkpoint's step.
-        "steps_per_second": (run.machine.md_step - run.machine.resumed_at_step) / seconds if seconds > 0
+        "steps_per_second": (simulation.md_step - simulation.resumed_at_step) / seconds if seconds > 0
         else float("nan"),
         **summarize_run(run.recorder.table.frame(), run.cfg.machine.depth, run.steps.spawn_t_w,
                         run.run_dir if run.trainer.is_global_zero else None),
@@ -290,11 +299,11 @@ def _execute(run: Run) -> dict[str, Any]:
     info_path = RunDir(run.run_dir).run_info
     info = json.loads(info_path.read_text())
     info["summary"] = summary
-    info.update(run.machine.force_paths())  # the trajectory's roundings depend on them
-    choice = run.machine.backend_choice  # and on the implementation that ran the step
+    info.update(simulation.force_paths())  # the trajectory's roundings depend on them
+    choice = simulation.backend_choice  # and on the implementation that ran the step
     info.update(backend=choice.name, backend_reason=choice.reason)
-    info["noise_stream"] = run.trainer.optimizers[0].noise_stream  # and its noise on this (a resume keeps the saved one)
+    info["noise_stream"] = simulation.optimizer.noise_stream  # and its noise on this (a resume keeps the saved one)
     atomic_write_text(info_path, json.dumps(info, indent=2))
-    log_run_hparams(run.trainer.loggers, info["config"], summary, run.machine.md_step)
+    log_run_hparams(run.trainer.loggers, info["config"], summary, simulation.md_step)
     log.info("%s", summary_table(summary, run.run_dir))
     return summary

@@ -3,11 +3,11 @@
     python tests/killed_run.py RUN_DIR FAULT [KEY=VALUE ...]
 
 FAULT is one of
-    N or kill@N          SIGKILL at MD step N, once every other callback has finished that step
+    N or kill@N          SIGKILL at MD step N, once every other reporter has finished that step
     kill-in-write@NAME:K SIGKILL during the K-th write of the file NAME, with half of it written
     term-twice@N         SIGTERM at MD step N, and again while the checkpoint it asks for is written
     pause@N:FILE         at MD step N create FILE.reached, then wait until FILE exists, and go on
-A test-only callback asks the machine to end an integration chunk at step N (`next_md_step`).
+A test-only reporter asks the run to stop at MD step N (its `next_step`).
 A kill leaves no cleanup and no flush, as a pre-empted or OOM-killed job; the fault-injection
 tests run this script in a subprocess.
 """
@@ -21,27 +21,27 @@ import time
 from pathlib import Path
 from typing import Any
 
-import lightning as L
 from hydra import compose, initialize_config_dir
 
 from tdlm_lightning.io import atomic
 from tdlm_lightning.run import build_run, execute
+from tdlm_lightning.simulation import SimulationView
 from tdlm_lightning.train import CONF_DIR
 
 PAUSE_LIMIT_S = 300
 
 
-class AtStep(L.Callback):
-    """Ends the chunk at MD step `step` and calls `act()` once the machine is there."""
+class AtStep:
+    """A reporter that ends the chunk at MD step `step` and calls `act()` once the run is there."""
 
     def __init__(self, step: int, act: Any) -> None:
         self.step, self.act, self.done = step, act, False
 
-    def next_md_step(self, step: int) -> int | None:
+    def next_step(self, step: int) -> int | None:
         return self.step if step < self.step else None
 
-    def on_train_batch_end(self, trainer: L.Trainer, pl_module: L.LightningModule, *args: Any) -> None:
-        if pl_module.md_step >= self.step and not self.done:
+    def report(self, view: SimulationView) -> None:
+        if view.step >= self.step and not self.done:
             self.done = True
             self.act()
 
@@ -122,7 +122,7 @@ def main(run_dir: str, fault: str, *overrides: str) -> None:
     callback = fault_callback(fault)
     run = build_run(cfg, run_dir)
     if callback is not None:
-        run.trainer.callbacks.append(callback)  # last: the other callbacks see step N first
+        run.machine.reporters.append(callback)  # last: the other reporters see step N first
     execute(run)
     if not fault.startswith("pause"):
         sys.exit(f"error: the run ended without meeting its fault {fault}")

@@ -17,9 +17,10 @@ ALLOWED = {
     "md": {"kernels"},
     "io": set(),
     "data": {"physics"},
-    "config": {"kernels", "physics", "md", "data"},
+    "config": {"kernels", "physics", "md", "data", "simulation"},
     "analysis": {"io", "physics"},
-    "lightning": {"kernels", "physics", "md", "io", "analysis"},
+    "simulation": {"kernels", "physics", "md", "io", "analysis"},
+    "lightning": {"kernels", "physics", "md", "io", "analysis", "simulation"},
 }
 
 

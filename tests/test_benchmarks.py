@@ -14,6 +14,7 @@ import bench
 import roofline
 import scaling
 from conftest import needs_native
+from simulations import small_simulation
 from tdlm_lightning.physics.hamiltonian import reference_layer_energies
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -28,14 +29,14 @@ def load_script(name: str):
 
 @pytest.mark.parametrize("backend", ["torch", pytest.param("native", marks=needs_native)])
 def test_integrate_allocates_nothing_that_persists_per_step(backend):
-    machine = bench.make_machine(bench.parse_args(f"--M 12 --N 3 --L 4 --replicas 2 --backend {backend}".split()))
-    optimizer = machine.make_optimizer()
-    machine.integrate(3, optimizer)
-    before = bench.held_memory(machine, optimizer)
-    grads = [p.grad.data_ptr() for p in machine.parameters()]
-    machine.integrate(10, optimizer)
-    assert bench.held_memory(machine, optimizer) == before
-    assert [p.grad.data_ptr() for p in machine.parameters()] == grads
+    simulation = small_simulation(n_train=12, width=3, backend=backend)
+    simulation.make_optimizer()
+    simulation.advance(3)
+    before = bench.held_memory(simulation)
+    grads = [p.grad.data_ptr() for p in simulation.state]
+    simulation.advance(10)
+    assert bench.held_memory(simulation) == before
+    assert [p.grad.data_ptr() for p in simulation.state] == grads
 
 
 def test_naive_baseline_has_the_same_energy(make_state):
@@ -75,17 +76,17 @@ def test_bench_names_the_bad_flag_before_any_work(argv, named, capsys):
 def test_the_roofline_counts_what_the_kernels_do_and_rates_them_against_measured_limits(capsys):
     limits = roofline.measure_limits(size=128, copy_bytes=1 << 22, repeats=1)
     assert limits.ops_per_s > 1e8 and limits.bytes_per_s > 1e8  # any CPU of this century
-    machine = bench.make_machine(bench.parse_args("--M 40 --N 4 --L 4 --replicas 2".split()))
+    machine = small_simulation(n_train=40, width=4)
     work = roofline.step_work(machine)
     assert work["forces"] == roofline.combined(work["first layer"], work["layer kernel"])
     state_bytes = sum(t.numel() * t.element_size() for t in machine.state)
     # The update reads x, v and the force and writes x and v: five state-sized passes.
     assert work["update"].bytes == 5 * state_bytes and work["noise"].bytes == state_bytes
     # The layer kernel's three small products per layer grow as N^2, its elementwise work as N.
-    wider = roofline.step_work(bench.make_machine(bench.parse_args("--M 40 --N 8 --L 4 --replicas 2".split())))
+    wider = roofline.step_work(small_simulation(n_train=40, width=8))
     assert 2 * work["layer kernel"].ops < wider["layer kernel"].ops < 4 * work["layer kernel"].ops
     optimizer = machine.make_optimizer()
-    machine.integrate(2, optimizer)
+    machine.advance(2)
     fractions = roofline.report(machine, optimizer, step_seconds=1e-3, repeats=1, limits=limits)
     out = capsys.readouterr().out
     # (the first layer's row is the forces' time less the layer kernel's, left out if not positive)

@@ -13,32 +13,32 @@ import pytest
 import torch
 from graph_emulation import EmulatedGraphBackend, HostSyncDuringCapture
 
-import bench
-from tdlm_lightning.lightning.cuda_graph import WARMUP_STEPS, GraphedSteps
-from tdlm_lightning.lightning.machine import ThermalMachine
+from simulations import small_simulation
+
 from tdlm_lightning.md import LangevinOptimizer
+from tdlm_lightning.simulation import Simulation
+from tdlm_lightning.simulation.cuda_graph import WARMUP_STEPS, GraphedSteps
 
 CHUNKS = (3, 23, 1, 17, 40)  # blocks, remainders, a chunk too short for any block
 
 
 def machine_and_optimizer(graph: GraphedSteps | None = None, device: str = "cpu"):
     """The torch backend: what a GPU runs (a capturable step is never the compiled CPU one)."""
-    machine = bench.make_machine(bench.parse_args(f"--M 30 --N 4 --L 4 --replicas 2 --device {device} "
-                                                  "--backend torch".split()))
-    machine.graphed_steps = graph
-    return machine, machine.make_optimizer(capturable=True, generator=torch.Generator(device).manual_seed(5))
+    simulation = small_simulation(device=device, backend="torch")
+    simulation.graphed_steps = graph
+    return simulation, simulation.make_optimizer(capturable=True, generator=torch.Generator(device).manual_seed(5))
 
 
-def trajectory(machine, optimizer, chunks=CHUNKS, spawn_after: int | None = None):
+def trajectory(simulation, optimizer, chunks=CHUNKS, spawn_after: int | None = None):
     """Positions, velocities, cached energies and generator state after each chunk."""
     seen = []
     for i, n in enumerate(chunks):
-        machine.integrate(n, optimizer)
-        seen.append((machine.md_step, [p.detach().clone() for p in machine.parameters()],
-                     [optimizer.state[p]["velocity"].clone() for p in machine.parameters()],
-                     machine.energies().clone(), optimizer.generator.get_state()))
+        simulation.advance(n)
+        seen.append((simulation.md_step, [p.detach().clone() for p in simulation.state],
+                     [v.clone() for v in simulation.velocities()],
+                     simulation.energies().clone(), optimizer.generator.get_state()))
         if i == spawn_after:
-            machine.spawn_replicas(2)  # fresh velocities from the integrator the machine last ran
+            simulation.spawn_replicas(2)  # fresh velocities from the simulation's integrator
     return seen
 
 
@@ -73,12 +73,12 @@ def test_a_block_never_takes_the_last_step_of_a_lightning_chunk(tiny_config, tmp
     runs = {}
     for name, graph in (("eager", None), ("graphed", GraphedSteps(4, EmulatedGraphBackend()))):
         run = build_run(tiny_config("t_max=2.0", "checkpoint.every_steps=0"), tmp_path / name)
-        run.machine.graphed_steps = graph
-        run.machine.configure_optimizers = lambda machine=run.machine: machine.make_optimizer(capturable=True)
+        run.simulation.graphed_steps = graph
+        run.machine.configure_optimizers = lambda simulation=run.simulation: simulation.make_optimizer(capturable=True)
         execute(run)
         runs[name] = run
     eager, graphed = runs["eager"], runs["graphed"]
-    graph = graphed.machine.graphed_steps
+    graph = graphed.simulation.graphed_steps
     assert graph.problem is None and graph.captures >= 1 and graph.backend.replays > graph.captures
     assert graphed.trainer.global_step == eager.trainer.global_step
     for p, q in zip(eager.machine.parameters(), graphed.machine.parameters()):
@@ -101,10 +101,10 @@ def test_train_py_wiring_on_a_machine_without_cuda(tiny_config, tmp_path):
     from tdlm_lightning.run import build_run, execute
 
     run = build_run(tiny_config("trainer.accelerator=auto", "trainer.cuda_graph_steps=5"), tmp_path / "auto")
-    assert run.machine.graphed_steps.steps == 5
+    assert run.simulation.graphed_steps.steps == 5
     with pytest.warns(UserWarning, match="not capturable"):
         execute(run)
-    assert run.machine.md_step == run.machine.total_steps and run.machine.graphed_steps.captures == 0
+    assert run.simulation.md_step == run.simulation.total_steps and run.simulation.graphed_steps.captures == 0
 
 
 class FailingBackend(EmulatedGraphBackend):
@@ -145,13 +145,13 @@ class RaisingReplayBackend(EmulatedGraphBackend):
 def test_a_failed_capture_or_check_falls_back_to_the_eager_trajectory(backend, why):
     eager = trajectory(*machine_and_optimizer())
     graph = GraphedSteps(5, backend)
-    machine, optimizer = machine_and_optimizer(graph)
-    backend.velocities = [optimizer.state[p]["velocity"] for p in machine.parameters()]
+    simulation, optimizer = machine_and_optimizer(graph)
+    backend.velocities = list(simulation.velocities())
     with pytest.warns(UserWarning, match=why):
-        graphed = trajectory(machine, optimizer)
+        graphed = trajectory(simulation, optimizer)
     assert_same(graphed, eager)
     assert why in graph.problem and graph.captures == 1
-    assert graph.block(machine._graph_program(optimizer).key) == 0  # given up: no second capture
+    assert graph.block(simulation.step_program().key) == 0  # given up: no second capture
 
 
 def test_no_memory_for_the_check_falls_back_to_the_eager_trajectory(monkeypatch):
@@ -159,14 +159,14 @@ def test_no_memory_for_the_check_falls_back_to_the_eager_trajectory(monkeypatch)
         def clone(self):
             raise torch.OutOfMemoryError("CUDA out of memory. Tried to allocate 20.00 GiB")
 
-    program = ThermalMachine._graph_program
+    program = Simulation.step_program
 
-    def without_memory(machine, optimizer):
-        made = program(machine, optimizer)
+    def without_memory(simulation):
+        made = program(simulation)
         made.tensors = [NoMemory()]
         return made
 
-    monkeypatch.setattr(ThermalMachine, "_graph_program", without_memory)
+    monkeypatch.setattr(Simulation, "step_program", without_memory)
     eager = trajectory(*machine_and_optimizer())
     graph = GraphedSteps(5, EmulatedGraphBackend())
     with pytest.warns(UserWarning, match="no memory for the check"):
@@ -176,11 +176,11 @@ def test_no_memory_for_the_check_falls_back_to_the_eager_trajectory(monkeypatch)
 
 def test_a_non_capturable_optimizer_is_refused_before_capture():
     graph = GraphedSteps(5, EmulatedGraphBackend())
-    machine, _ = machine_and_optimizer(graph)
-    optimizer = machine.make_optimizer(capturable=False, generator=torch.Generator().manual_seed(5))
+    simulation, _ = machine_and_optimizer(graph)
+    simulation.make_optimizer(capturable=False, generator=torch.Generator().manual_seed(5))
     with pytest.warns(UserWarning, match="not capturable"):
-        machine.integrate(20, optimizer)
-    assert graph.captures == 0 and machine.md_step == 20 and "not capturable" in graph.problem
+        simulation.advance(20)
+    assert graph.captures == 0 and simulation.md_step == 20 and "not capturable" in graph.problem
 
 
 def test_the_capturable_step_makes_no_host_read():

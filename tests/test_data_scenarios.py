@@ -13,7 +13,7 @@ from conftest import needs_native
 from tdlm_lightning.config import ConfigError
 from tdlm_lightning.data import load_binary_mnist
 from tdlm_lightning.data.scenarios import load_scenario
-from tdlm_lightning.lightning.callbacks.teacher_overlap import TeacherOverlapMonitor
+from tdlm_lightning.simulation.reporters.teacher_overlap import TeacherOverlapMonitor
 from tdlm_lightning.physics.feedforward import accuracy
 from tdlm_lightning.physics.observables import mean_square, teacher_student_overlap
 from tdlm_lightning.run import build_run, execute, prepare_config
@@ -95,9 +95,10 @@ def test_the_logged_r_of_a_student_started_as_its_teacher_is_the_mean_square_wei
     run = _teacher_run(tiny_config, tmp_path / "run", "t_max=0.4")
     run.datamodule.setup()
     teacher = run.datamodule.data.teacher
+    student = run.simulation.state
     for name in ("J_in", "J_mid", "J_out"):  # the student's J_l = the teacher's, in every sample
-        getattr(run.machine, name).data.copy_(getattr(teacher, name).expand_as(getattr(run.machine, name)))
-    student_S = run.machine.S.detach().clone()
+        getattr(student, name).data.copy_(getattr(teacher, name).expand_as(getattr(student, name)))
+    student_S = student.S.detach().clone()
     execute(run)
     frame = pd.read_csv(run.run_dir / "metrics.csv")
     start = frame[frame.step == 0].set_index(["quantity", "layer"])["mean"]
@@ -122,7 +123,7 @@ def test_both_scenarios_train_on_both_backends(tiny_config, tmp_path, kind, back
     assert (run.cfg.machine.n_input, run.cfg.machine.n_output) == (4, 4)
     summary = execute(run)
     forces = "NativeForces" if backend == "native" else "TorchForces"
-    assert run.machine.force_paths() == {"backend": backend, "forces": forces, "first_layer_path": "GEMMs"}
+    assert run.simulation.force_paths() == {"backend": backend, "forces": forces, "first_layer_path": "GEMMs"}
     assert summary["energy_ratio_final"] < 1  # 50 MD steps of cooling lower E from the random start
 
 
@@ -132,10 +133,10 @@ def test_a_teacher_run_resumes_bit_for_bit_and_refuses_another_teacher(tiny_conf
     execute(reference)
     real_measure = TeacherOverlapMonitor.measure
 
-    def dies_at_step_30(self, trainer, machine):  # after the spawn at step 20 and the checkpoint at 26
-        if machine.md_step >= 30:
+    def dies_at_step_30(self, view):  # after the spawn at step 20 and the checkpoint at 26
+        if view.step >= 30:
             raise RuntimeError("killed")
-        real_measure(self, trainer, machine)
+        real_measure(self, view)
 
     monkeypatch.setattr(TeacherOverlapMonitor, "measure", dies_at_step_30)
     with pytest.raises(RuntimeError, match="killed"):

@@ -109,7 +109,7 @@ def test_sigterm_twice_then_a_second_writer_into_the_running_run(reference, tmp_
     sent: list[int] = []
     on_write("last.ckpt", lambda fd: bool(sent) and not os.kill(os.getpid(), signal.SIGTERM))
     stopped = build_run(compose(ARGS), run_dir)
-    stopped.trainer.callbacks.append(AtStep(when, lambda: sent.append(1) or os.kill(os.getpid(), signal.SIGTERM)))
+    stopped.machine.reporters.append(AtStep(when, lambda: sent.append(1) or os.kill(os.getpid(), signal.SIGTERM)))
     with pytest.raises(RunInterrupted, match=f"signal {int(signal.SIGTERM)} at MD step"):
         execute(stopped)
     saved = steps_saved(run_dir)
@@ -123,7 +123,7 @@ def test_sigterm_twice_then_a_second_writer_into_the_running_run(reference, tmp_
         second.append((result, unchanged(run_dir) == before))
 
     resumed = build_run(compose(ARGS + ["ckpt_path=last"]), run_dir)
-    resumed.trainer.callbacks.append(AtStep(saved + 1, second_writer))
+    resumed.machine.reporters.append(AtStep(saved + 1, second_writer))
     execute(resumed)
     refused, untouched = second[0]
     assert refused.returncode == 1 and untouched

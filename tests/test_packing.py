@@ -3,15 +3,28 @@
 from __future__ import annotations
 
 import copy
-from types import SimpleNamespace
+from unittest import mock
 
 import pytest
 import torch
 
 from conftest import needs_native
-from tdlm_lightning.lightning.machine import WALLS, ThermalMachine
-from tdlm_lightning.md import LangevinOptimizer, langevin
+from simulations import small_simulation
+from tdlm_lightning.md import LangevinOptimizer, functional, langevin
 from tdlm_lightning.md.packing import FlatSpans, pack, span
+
+
+def covered(opt: LangevinOptimizer) -> list[int]:
+    """One step of ``opt``: how many tensors each of its update calls (`functional.step`) covers."""
+    real, sizes = functional.step, []
+
+    def counting(hyper, xs, *args, **kwargs):
+        sizes.append(len(xs))
+        return real(hyper, xs, *args, **kwargs)
+
+    with mock.patch.object(functional, "step", counting):
+        opt.step()
+    return sizes
 
 
 def _params(packed: bool) -> list[torch.nn.Parameter]:
@@ -28,13 +41,13 @@ def _run(packed: bool, fused_step: bool, noise: str):
     opt = LangevinOptimizer(params, dt=0.1, temperature=0.05, friction=1.0, bounds=(-1.0, 1.0),
                             generator=torch.Generator().manual_seed(1), fused=fused_step, noise=noise)
     grads = pack([torch.empty_like(p) for p in params]) if packed else [torch.empty_like(p) for p in params]
-    for _ in range(40):
+    for step in range(40):
         for p, g in zip(params, grads):
             torch.mul(p.detach(), -2.0, out=g)  # U = -x^2 pushes walkers onto the walls
             p.grad = g
-        opt.step()
-    (call,) = opt._plan.calls
-    return params, opt, len(call.xs)
+        calls = covered(opt) if step == 39 else opt.step()
+    (tensors,) = calls
+    return params, opt, tensors
 
 
 @pytest.mark.parametrize(("fused_step", "noise"), [(False, "torch"), pytest.param(True, "torch", marks=needs_native),
@@ -74,9 +87,8 @@ def test_a_frozen_parameter_splits_the_span_with_the_numbers_of_the_loose_layout
             p.grad = g
         if frozen:
             params[1].grad = None
-        opt.step()
+        assert covered(opt) == [2 if frozen else 1]
         runs.append([opt.state[p]["velocity"].clone() for p in params])
-        assert [len(c.xs) for c in opt._plan.calls] == [2 if frozen else 1]
     assert all(torch.equal(a, b) for a, b in zip(runs[0], runs[1]))
     if noise == "philox":  # tensor i's values start at its place among all parameters: freezing one changes
         assert torch.equal(runs[0][0], runs[2][0]) and torch.equal(runs[0][2], runs[2][2])  # no other's noise
@@ -124,31 +136,23 @@ def test_a_prepared_step_is_redone_whenever_groups_or_tensors_change(monkeypatch
         assert torch.equal(x, y)
 
 
-def _data(n_train: int, n_test: int = 2) -> SimpleNamespace:
-    g = torch.Generator().manual_seed(3)
-    images = lambda n: torch.where(torch.rand(n, 784, generator=g) > 0.5, 1.0, -1.0)  # noqa: E731
-    labels = lambda n: torch.eye(2)[torch.randint(0, 2, (n,), generator=g)] * 2 - 1  # noqa: E731
-    return SimpleNamespace(train_images=images(n_train), train_labels=labels(n_train), test_images=images(n_test),
-                           test_labels=labels(n_test))
-
-
-def test_the_machine_keeps_its_state_packed_through_spawns_and_conversions():
-    machine = ThermalMachine(width=3, depth=4, n_train=12, n_samples=2, dt=1e-2, temperature=1e-3, friction=1.0,
-                             t_max=1e-2)
-    machine.set_boundaries(_data(12))
-    before = [p.detach().clone() for p in machine.parameters()]
+def test_the_simulation_keeps_its_state_packed_through_spawns_and_conversions():
+    simulation = small_simulation(n_train=12, width=3, n_samples=2, dt=1e-2, temperature=1e-3, friction=1.0,
+                                  t_max=1e-2)
+    before = [p.detach().clone() for p in simulation.state]
 
     def packed() -> bool:
-        return span([p.data for p in machine.parameters()]) is not None
+        return span([p.data for p in simulation.state]) is not None
 
     assert packed()
-    machine.spawn_replicas(3, resample_velocities=False)  # no integrator yet
-    assert packed() and machine.n_total == 6
-    assert torch.equal(machine.J_in[3:6], before[1][1].expand(3, -1, -1))  # sample 1's copies
-    machine.double()
-    assert packed() and machine.S.dtype == torch.float64
-    opt = LangevinOptimizer(machine.parameters(), dt=1e-2, temperature=1e-3, friction=1.0, bounds=WALLS)
-    machine.integrate(2, opt)
-    assert span([p.grad for p in machine.parameters()]) is not None
-    assert span([opt.state[p]["velocity"] for p in machine.parameters()]) is not None
-    assert len(opt._plan.calls[0].xs) == 1  # one call over the whole state
+    simulation.make_optimizer()
+    simulation.spawn_replicas(3)
+    assert packed() and simulation.n_total == 6
+    assert torch.equal(simulation.state.J_in[3:6], before[1][1].expand(3, -1, -1))  # sample 1's copies
+    simulation.to(torch.float64)
+    assert packed() and simulation.state.S.dtype == torch.float64
+    optimizer = simulation.make_optimizer()  # of the converted state
+    simulation.advance(2)
+    assert span([p.grad for p in simulation.state]) is not None
+    assert span(list(simulation.velocities())) is not None
+    assert covered(optimizer) == [1]  # one call over the whole state

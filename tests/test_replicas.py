@@ -10,8 +10,8 @@ import pytest
 import torch
 
 from tdlm_lightning.analysis.phases import COLLAPSE_THRESHOLD
-from tdlm_lightning.lightning.callbacks.correlations import CorrelationMonitor
-from tdlm_lightning.lightning.callbacks.replicas import ReplicaSpawner
+from tdlm_lightning.simulation.reporters.correlations import CorrelationMonitor
+from tdlm_lightning.simulation.reporters.spawner import ReplicaSpawner
 from tdlm_lightning.physics.observables import cross_sample_pairs, within_sample_pairs
 from tdlm_lightning.run import build_run, execute
 
@@ -33,21 +33,20 @@ def spawned_run(tmp_path_factory):
     class Probe(ReplicaSpawner):
         """Records the optimizer, parameters, kinetic temperature and spin velocities before the spawn."""
 
-        def _maybe_spawn(self, trainer, machine):
+        def report(self, view):
             nonlocal optimizer_before
-            if machine.md_step == self.t_w_step and machine.n_replicas == 1:
-                optimizer = trainer.optimizers[0]
-                optimizer_before = (optimizer, [id(p) for p in machine.parameters()],
-                                    float(optimizer.kinetic_temperature()),
-                                    optimizer.state[machine.S]["velocity"].clone())
-            super()._maybe_spawn(trainer, machine)
+            if view.step == self.t_w_step and view.n_replicas == 1:
+                optimizer = run.trainer.optimizers[0]
+                optimizer_before = (optimizer, [id(p) for p in run.machine.parameters()],
+                                    float(view.kinetic_temperature()), view.velocities().S.clone())
+            super().report(view)
 
-    callbacks = run.trainer.callbacks
-    index = next(i for i, c in enumerate(callbacks) if isinstance(c, ReplicaSpawner))
-    spawner = callbacks[index]
+    reporters = run.machine.reporters
+    index = next(i for i, r in enumerate(reporters) if isinstance(r, ReplicaSpawner))
+    spawner = reporters[index]
     assert spawner.t_w_step == 20  # t_w = 0.2 at dt = 0.01, converted by the config
     assert spawner.velocities == "maxwell" and spawner.recorder is not None  # the defaults, wired by the run
-    callbacks[index] = Probe(N_REPLICAS, spawner.t_w_step, recorder=spawner.recorder)
+    reporters[index] = Probe(run.simulation, N_REPLICAS, spawner.t_w_step, recorder=spawner.recorder)
     execute(run)
     return run, run_dir, pd.read_csv(run_dir / "metrics.csv"), optimizer_before
 
@@ -61,8 +60,8 @@ def test_spawn_keeps_optimizer_parameters_and_step_count(spawned_run):
     optimizer, param_ids, _, _ = before
     assert run.trainer.optimizers[0] is optimizer
     assert [id(p) for p in run.machine.parameters()] == param_ids
-    assert run.machine.n_total == N_SAMPLES * N_REPLICAS
-    assert run.machine.md_step == run.machine.total_steps == 300
+    assert run.simulation.n_total == N_SAMPLES * N_REPLICAS
+    assert run.simulation.md_step == run.simulation.total_steps == 300
     for p in run.machine.parameters():
         velocity = optimizer.state[p]["velocity"]
         assert velocity.shape == p.shape
@@ -71,7 +70,7 @@ def test_spawn_keeps_optimizer_parameters_and_step_count(spawned_run):
 def test_identical_replicas_at_spawn(spawned_run):
     """At t = 0 every replica equals its sample: q_l = c_l(0, t_w) = <S_l^2>, Q_l = C_l(0, t_w)."""
     run, _, frame, _ = spawned_run
-    monitor = next(c for c in run.trainer.callbacks if isinstance(c, CorrelationMonitor))
+    monitor = next(r for r in run.machine.reporters if isinstance(r, CorrelationMonitor))
     snapshot_S = monitor.snapshots[0.2][0]  # [L-1, R, M, N]
     mean_square = snapshot_S.double().square().mean(dim=(2, 3)).mean(dim=1).numpy()
     for spin, auto in (("q", "c"), ("Q", "C")):
@@ -146,7 +145,7 @@ def test_mean_square_and_normalised_overlap_are_logged_and_sane(spawned_run):
     # At t_max, S2 is the diagonal of the saved overlap matrices, averaged over all replicas.
     q_end = np.load(run_dir / "overlaps.npz")["q"][-1]  # [L-1, R, R] at t = 2.8, the last step
     diagonal = np.diagonal(q_end, axis1=1, axis2=2).mean(axis=1)
-    np.testing.assert_allclose(wide.loc[run.machine.total_steps, 1:].to_numpy(), diagonal, rtol=1e-5)
+    np.testing.assert_allclose(wide.loc[run.simulation.total_steps, 1:].to_numpy(), diagonal, rtol=1e-5)
 
     qn = rows(frame, "q_normalised")
     assert set(qn.step) == set(rows(frame, "q").step)
@@ -155,7 +154,7 @@ def test_mean_square_and_normalised_overlap_are_logged_and_sane(spawned_run):
 
     layers = pd.read_csv(run_dir / "layers.csv")
     assert {"s2_star", "s2_star_sem", "q_star_normalised", "q_star_normalised_sem"} <= set(layers.columns)
-    final = wide.loc[run.machine.total_steps]
+    final = wide.loc[run.simulation.total_steps]
     np.testing.assert_allclose(layers.s2_star, final.loc[layers.layer].to_numpy())
     assert ((layers.s2_star >= 0) & (layers.s2_star <= 1)).all()
     assert (layers.q_star_normalised.abs() <= 1 + 1e-6).all()
@@ -230,7 +229,7 @@ def test_small_fields_and_spin_histograms_are_logged(spawned_run):
     run, run_dir, frame, _ = spawned_run
     small = frame[frame.quantity == "small_fields"]
     assert set(small.step) == set(frame[frame.quantity == "S2"].step)
-    fields = local_fields(run.machine.state, run.machine.images)  # the state at t_max
+    fields = local_fields(run.simulation.state, run.simulation.tensors.images)  # the state at t_max
     share = [(h.abs() < 0.1).double().mean(dim=(1, 2)).reshape(N_SAMPLES, N_REPLICAS).mean(dim=1).mean()
              for h in fields]
     layers = pd.read_csv(run_dir / "layers.csv")
@@ -240,20 +239,13 @@ def test_small_fields_and_spin_histograms_are_logged(spawned_run):
 
 
 def _small_machine(n_samples: int = 2, temperature: float = 1e-3):
-    """A standalone machine on the torch backend with its own integrator, seeded."""
-    from types import SimpleNamespace
+    """A simulation on the torch backend with its integrator on the torch stream, seeded."""
+    from simulations import small_simulation
 
-    from tdlm_lightning.lightning.machine import ThermalMachine
-
-    g = torch.Generator().manual_seed(3)
-    images = lambda n: torch.where(torch.rand(n, 784, generator=g) > 0.5, 1.0, -1.0)  # noqa: E731
-    labels = lambda n: torch.eye(2)[torch.randint(0, 2, (n,), generator=g)] * 2 - 1  # noqa: E731
-    machine = ThermalMachine(width=3, depth=4, n_train=12, n_samples=n_samples, dt=1e-2, temperature=temperature,
-                             friction=1.0, backend="torch", t_max=1.0, seed=5)
-    machine.set_boundaries(SimpleNamespace(train_images=images(12), train_labels=labels(12),
-                                           test_images=images(2), test_labels=labels(2)))
+    simulation = small_simulation(n_train=12, width=3, n_samples=n_samples, dt=1e-2, temperature=temperature,
+                                  friction=1.0, backend="torch", t_max=1.0, seed=5)
     torch.manual_seed(11)  # the integrator's generator is seeded from the global one
-    return machine, machine.make_optimizer(noise="torch")
+    return simulation, simulation.make_optimizer(noise="torch")
 
 
 def _parent_noise(machine):
@@ -265,7 +257,7 @@ def _parent_noise(machine):
         n_r = machine.n_replicas
         pieces = []
         for name, dim in REPLICA_DIM.items():
-            p = getattr(machine, name)
+            p = getattr(machine.state, name)
             shape = list(p.shape)
             shape[dim] //= n_r
             noise = torch.randn(shape, generator=source.generator, dtype=p.dtype)
@@ -281,9 +273,8 @@ def _parent_noise(machine):
     return draw
 
 
-def _state(machine, optimizer):
-    return [p.detach().clone() for p in machine.parameters()] + \
-        [optimizer.state[p]["velocity"].clone() for p in machine.parameters()]
+def _state(simulation):
+    return [p.detach().clone() for p in simulation.state] + [v.clone() for v in simulation.velocities()]
 
 
 @pytest.mark.parametrize("velocities", ["inherit", "maxwell"])
@@ -291,25 +282,21 @@ def test_inherited_velocities_and_the_same_noise_reproduce_the_parent_bit_for_bi
     """Replicas of one sample differ only through their noise. Given their sample's velocities and,
     step by step, the noise the sample alone would draw, every replica follows the unspawned sample
     bit for bit; with fresh Maxwell velocities (the control) none does."""
-    from tdlm_lightning.lightning.callbacks.replicas import inherit_velocities
     from tdlm_lightning.md.noise import NoiseSource
     from tdlm_lightning.physics.state import REPLICA_DIM
 
     n_r, before, after = 3, 7, 25
-    parent, parent_optimizer = _small_machine()
+    parent, _ = _small_machine()
     monkeypatch.setattr(NoiseSource, "draw", _parent_noise(parent))
-    parent.integrate(before + after, parent_optimizer)
-    expected = _state(parent, parent_optimizer)
+    parent.advance(before + after)
+    expected = _state(parent)
 
-    spawned, optimizer = _small_machine()
+    spawned, _ = _small_machine()
     monkeypatch.setattr(NoiseSource, "draw", _parent_noise(spawned))
-    spawned.integrate(before, optimizer)
-    if velocities == "inherit":
-        inherit_velocities(spawned, n_r)
-    else:
-        spawned.spawn_replicas(n_r)
-    spawned.integrate(after, optimizer)
-    got = _state(spawned, optimizer)
+    spawned.advance(before)
+    spawned.spawn_replicas(n_r, velocities)
+    spawned.advance(after)
+    got = _state(spawned)
 
     dims = list(REPLICA_DIM.values()) * 2
     for want, have, dim in zip(expected, got, dims):
@@ -321,20 +308,19 @@ def test_inherited_velocities_and_the_same_noise_reproduce_the_parent_bit_for_bi
 def test_inherited_replicas_start_with_their_samples_velocities_and_part_by_their_noise():
     """On the default (philox) stream each replica draws its own noise: inherited replicas start
     identical, positions and velocities, and differ after one step; at kT = 0 (no noise) they never do."""
-    from tdlm_lightning.lightning.callbacks.replicas import inherit_velocities
     from tdlm_lightning.physics.state import REPLICA_DIM
 
     for temperature, part in ((1e-3, True), (0.0, False)):
-        machine, _ = _small_machine(temperature=temperature)
-        optimizer = machine.make_optimizer()
+        simulation, _ = _small_machine(temperature=temperature)
+        optimizer = simulation.make_optimizer()
         assert optimizer.noise_stream == "philox"
-        machine.integrate(5, optimizer)
-        parents = _state(machine, optimizer)
-        inherit_velocities(machine, 2)
-        for want, have, dim in zip(parents, _state(machine, optimizer), list(REPLICA_DIM.values()) * 2):
+        simulation.advance(5)
+        parents = _state(simulation)
+        simulation.spawn_replicas(2, "inherit")
+        for want, have, dim in zip(parents, _state(simulation), list(REPLICA_DIM.values()) * 2):
             assert torch.equal(have, want.repeat_interleave(2, dim=dim))
-        machine.integrate(1, optimizer)
-        S = machine.S.detach()  # [L-1, R, N, M], replicas 2s and 2s + 1 of sample s
+        simulation.advance(1)
+        S = simulation.state.S  # [L-1, R, N, M], replicas 2s and 2s + 1 of sample s
         assert (not torch.equal(S[:, 0::2], S[:, 1::2])) == part
 
 

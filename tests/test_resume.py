@@ -14,6 +14,7 @@ import torch
 
 from conftest import compose
 from run_outputs import ARGS, assert_same_run, snapshot, train
+from simulations import small_simulation
 from tdlm_lightning.run import build_run, execute
 
 F64 = "machine.dtype=float64"
@@ -68,8 +69,8 @@ def test_a_later_waiting_time_branches_from_the_checkpoint_before_an_earlier_spa
 def test_a_checkpoint_of_another_spin_layout_is_refused_before_loading():
     from tdlm_lightning.lightning.machine import ThermalMachine
 
-    machine = ThermalMachine(width=3, depth=3, n_train=5, n_input=4)
+    machine = ThermalMachine(small_simulation(n_train=5, width=3, depth=3, n_samples=1, n_input=4))
     checkpoint = {"hyper_parameters": dict(machine.hparams), "tdlm": {"md_step": 7, "n_replicas": 1},
-                  "state_dict": {"S": machine.S.detach().transpose(2, 3).clone()}}  # [L-1, R, M, N]
+                  "state_dict": {"S": machine.simulation.state.S.detach().transpose(2, 3).clone()}}  # [L-1, R, M, N]
     with pytest.raises(ValueError, match=r"spins S have shape \[2, 1, 5, 3\].*\[2, 1, 3, 5\]"):
         machine.on_load_checkpoint(checkpoint)

@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import math
 
-import lightning as L
 import pandas as pd
 import pytest
 import torch
@@ -123,17 +122,17 @@ class Stopped(RuntimeError):
     """The run was ended on purpose, as by a kill."""
 
 
-class StopAtStep(L.Callback):
-    """Ends the chunk at MD step `step` and raises there, after the other callbacks saw it."""
+class StopAtStep:
+    """A reporter that ends the chunk at MD step `step` and raises there, after the others saw it."""
 
     def __init__(self, step: int) -> None:
         self.step = step
 
-    def next_md_step(self, step: int) -> int | None:
+    def next_step(self, step: int) -> int | None:
         return self.step if step < self.step else None
 
-    def on_train_batch_end(self, trainer, pl_module, *args) -> None:
-        if pl_module.md_step >= self.step:
+    def report(self, view) -> None:
+        if view.step >= self.step:
             raise Stopped(f"stopped at MD step {self.step}")
 
 
@@ -154,7 +153,7 @@ def test_a_scheduled_run_logs_its_bath_and_resumes_bit_for_bit(tmp_path):
     assert not frame[frame.quantity == "kinetic_temperature"].empty  # logged beside it
 
     stopped = build_run(compose(SCHEDULED + ["ckpt_path=last"]), tmp_path / "resumed")
-    stopped.trainer.callbacks.append(StopAtStep(70))
+    stopped.machine.reporters.append(StopAtStep(70))
     with pytest.raises(Stopped):
         execute(stopped)
     checkpoint = torch.load(tmp_path / "resumed" / "checkpoints" / "last.ckpt", weights_only=False)

@@ -22,7 +22,7 @@ def run_tiny(cfg, tmp_path, name="run"):
 def test_md_step_count_is_exact_and_logged(tiny_config, tmp_path):
     cfg = tiny_config("t_max=0.37", "dynamics.dt=0.01")
     run, summary, frame = run_tiny(cfg, tmp_path)
-    assert run.machine.md_step == 37 == summary["md_steps"]
+    assert run.simulation.md_step == 37 == summary["md_steps"]
     energy_steps = sorted(frame[(frame.quantity == "energy") & (frame.layer == 0)].step)
     assert energy_steps == log_spaced_steps(37, 4)
     times = frame[frame.quantity == "time"]
@@ -35,10 +35,10 @@ def test_same_seed_same_trajectory_different_seed_differs(tiny_config, tmp_path)
     first, _, f1 = run_tiny(tiny_config("seed=3"), tmp_path, "a")
     second, _, f2 = run_tiny(tiny_config("seed=3"), tmp_path, "b")
     third, _, f3 = run_tiny(tiny_config("seed=4"), tmp_path, "c")
-    for p, q in zip(first.machine.state, second.machine.state):
+    for p, q in zip(first.simulation.state, second.simulation.state):
         assert torch.equal(p, q)
     pd.testing.assert_frame_equal(f1, f2)
-    assert not torch.equal(first.machine.J_in, third.machine.J_in)
+    assert not torch.equal(first.simulation.state.J_in, third.simulation.state.J_in)
 
 
 def network_accuracy(weights: list[np.ndarray], images: np.ndarray, labels: np.ndarray, activation: str) -> float:
@@ -62,7 +62,7 @@ def test_energy_falls_and_the_final_accuracies_are_the_final_weights(tiny_config
     ratio = frame[(frame.quantity == "energy_ratio") & (frame.layer == 0)].sort_values("step")["mean"].to_numpy()
     assert ratio[0] == pytest.approx(1.0)
     assert np.isfinite(ratio).all() and ratio[-1] < 0.9
-    weights = [J.detach().double().numpy() for J in run.machine.state.weight_layers()]
+    weights = [J.detach().double().numpy() for J in run.simulation.state.weight_layers()]
     data = run.datamodule.data
     for split, images, labels in (("test", data.test_images, data.test_labels),
                                   ("train", data.train_images, data.train_labels)):

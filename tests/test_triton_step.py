@@ -23,13 +23,13 @@ from conftest import needs_native, rerun_in_interpreter, reruns_in_interpreter
 from conftest import needs_triton as interpreted
 from test_fused_step import _probe, _same
 from tdlm_lightning.kernels import backend
-from tdlm_lightning.lightning.machine import ThermalMachine
 from tdlm_lightning.md import LangevinOptimizer, fused, functional
 from tdlm_lightning.md.hyper import parse
 from tdlm_lightning.md.philox import stream_words
 from tdlm_lightning.physics.fused_forces import SpinStep, TritonForces
 from tdlm_lightning.physics.hamiltonian import AutogradForces
 from tdlm_lightning.physics.state import TdlmState
+from tdlm_lightning.simulation import Simulation
 
 KEY, COUNTER, FIRST = (0x1234, 0xFEDCBA98), 2**33 + 5, 70  # words past 2^31 and 2^32: every word of the layout
 
@@ -150,15 +150,15 @@ def test_a_resumed_run_continues_bit_for_bit():
 def test_backend_triton_runs_the_machine_on_the_fused_step(make_state):
     state, images, labels = make_state(depth=3, replicas=2, n_train=16, width=3, n_input=8, dtype=torch.float32)
     data = SimpleNamespace(train_images=images, train_labels=labels, test_images=images, test_labels=labels)
-    machine = ThermalMachine(width=3, depth=3, n_train=16, n_input=8, n_samples=2, backend="triton").to(DEVICE)
+    machine = Simulation(width=3, depth=3, n_train=16, n_input=8, n_samples=2, backend="triton").to(DEVICE)
     machine.set_boundaries(data)
     assert machine.backend_choice.name == "triton" and (DEVICE == "cuda" or "interpreter" in machine.backend_choice.reason)
     assert isinstance(machine.force_field(), TritonForces)
     optimizer = machine.make_optimizer()
     assert optimizer.fused and optimizer.noise_stream == "philox"
-    machine.integrate(3, optimizer)
+    machine.advance(3)
     assert bool(torch.isfinite(machine.energies()).all()) and math.isfinite(machine.kinetic_temperature().item())
-    assert all(bool(((p > -1) & (p < 1)).all()) for p in machine.parameters())
+    assert all(bool(((p > -1) & (p < 1)).all()) for p in machine.state)
 
 
 @interpreted
@@ -272,21 +272,21 @@ def test_graphed_fused_steps_replay_the_eager_trajectory_bit_for_bit(make_state)
     """The triton backend's whole step (fused spin update, weights' step, device counter) captured
     once and replayed: the same positions, velocities and counter as eager steps."""
     from graph_emulation import EmulatedGraphBackend
-    from tdlm_lightning.lightning.cuda_graph import GraphedSteps
+    from tdlm_lightning.simulation.cuda_graph import GraphedSteps
 
     state, images, labels = make_state(depth=3, replicas=2, n_train=24, width=3, n_input=8, dtype=torch.float32)
     data = SimpleNamespace(train_images=images, train_labels=labels, test_images=images, test_labels=labels)
     runs = []
     for graph in (None, GraphedSteps(3, EmulatedGraphBackend())):
         torch.manual_seed(0)
-        machine = ThermalMachine(width=3, depth=3, n_train=24, n_input=8, n_samples=2, backend="triton").to(DEVICE)
+        machine = Simulation(width=3, depth=3, n_train=24, n_input=8, n_samples=2, backend="triton").to(DEVICE)
         machine.set_boundaries(data)
         machine.graphed_steps = graph
         optimizer = machine.make_optimizer(capturable=True, generator=torch.Generator(DEVICE).manual_seed(4))
         assert optimizer.fused and optimizer.capture_key() is not None
-        machine.integrate(11, optimizer)
-        runs.append(([p.detach().clone() for p in machine.parameters()],
-                     [optimizer.state[p]["velocity"].clone() for p in machine.parameters()],
+        machine.advance(11)
+        runs.append(([p.detach().clone() for p in machine.state],
+                     [v.clone() for v in machine.velocities()],
                      optimizer.state_dict()["noise_stream"]["counter"], graph))
     (eager_x, eager_v, eager_counter, _), (x, v, counter, graph) = runs
     assert graph.problem is None and graph.captures == 1

@@ -140,7 +140,7 @@ def gather(sweep_dir: str | os.PathLike, runs: pd.DataFrame, filename: str) -> p
 
 
 def load_overlaps(run_dir: str | os.PathLike) -> dict[str, np.ndarray] | None:
-    """The arrays of a run's overlaps.npz (layout: tdlm_lightning.lightning.callbacks.correlations), or None."""
+    """The arrays of a run's overlaps.npz (layout: tdlm_lightning.simulation.reporters.correlations), or None."""
     path = RunDir(run_dir).overlaps
     if not path.is_file():
         return None

@@ -22,6 +22,7 @@ from tdlm_lightning.kernels.backend import BACKENDS
 from tdlm_lightning.md import hyper, schedule
 from tdlm_lightning.md.langevin import INIT_VELOCITIES
 from tdlm_lightning.physics.state import DTYPES
+from tdlm_lightning.simulation.simulation import VELOCITIES
 
 
 class ConfigError(ValueError):
@@ -121,7 +122,7 @@ SCHEMA: dict[str, Key] = {
                         allowed="0 <= t_w < t_max, whole steps", check=_non_negative),
     "replicas.velocities": Key("choice", "the replicas' velocities at t_w: fresh Maxwell-Boltzmann at kT (the "
                                "paper's, a quench from the machine's kinetic temperature) or their sample's own "
-                               "(replicas then differ only by their noise)", choices=("maxwell", "inherit")),
+                               "(replicas then differ only by their noise)", choices=VELOCITIES),
     "observe.points_per_decade": Key("float", "measurements per decade of the log-spaced clock", allowed=">= 1",
                                      check=_at_least(1)),
     "observe.t_w_auto": Key("list", "extra waiting times with their own snapshot for c, C (no spawn)",

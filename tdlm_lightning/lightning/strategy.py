@@ -1,7 +1,7 @@
 """The Lightning strategy of a run shared by K processes (`trainer.devices` = K > 1): DDP's
 processes and collectives, without DistributedDataParallel.
 
-Each process integrates its own block of the replicas (`lightning.sharding`). Replicas never
+Each process integrates its own block of the replicas (`simulation.sharding`). Replicas never
 interact, so there is nothing to all-reduce: the machine is not wrapped (no parameter broadcast
 from rank 0, no gradient hooks), and the processes meet only where an observer or the checkpoint
 gathers. A checkpoint holds the whole run, in the layout one process has (positions, E(0) and
@@ -22,14 +22,13 @@ import numpy as np
 import torch
 from hydra.core.hydra_config import HydraConfig
 from hydra.utils import get_original_cwd, to_absolute_path
-from lightning.fabric.strategies.launchers.subprocess_script import _basic_subprocess_cmd
 from lightning.pytorch.strategies import DDPStrategy
-from lightning.pytorch.strategies.launchers.subprocess_script import _SubprocessScriptLauncher
 from lightning.pytorch.trainer.states import TrainerStatus
 from torch.optim import Optimizer
 
-from tdlm_lightning.lightning.sharding import REPLICA_ENTRIES, check_devices, replica_block, whole_replicas
+from tdlm_lightning.lightning.private_api import SubprocessScriptLauncher, basic_subprocess_cmd
 from tdlm_lightning.physics.state import REPLICA_DIM
+from tdlm_lightning.simulation.sharding import REPLICA_ENTRIES, check_devices, replica_block, whole_replicas
 
 __all__ = ["ReplicaShards", "rank_seed"]
 
@@ -44,7 +43,7 @@ def rank_seed(seed: int, rank: int) -> int:
     return int(np.random.SeedSequence(seed, spawn_key=(rank,)).generate_state(1)[0])
 
 
-class JobLauncher(_SubprocessScriptLauncher):
+class JobLauncher(SubprocessScriptLauncher):
     """Lightning's subprocess launcher, whose children run the current Hydra job in its output
     directory (Lightning's own re-runs the command line, which in a sweep is the whole sweep)."""
 
@@ -74,7 +73,7 @@ class JobLauncher(_SubprocessScriptLauncher):
         """The children's command line and working directory: this script again, or this Hydra job
         in its output directory (logging to stdout: rank 0 alone writes into the run directory)."""
         if not HydraConfig.initialized():
-            return list(_basic_subprocess_cmd()), None
+            return list(basic_subprocess_cmd()), None
         hydra = HydraConfig.get()
         command = [sys.executable, to_absolute_path(sys.argv[0]), *hydra.overrides.task,
                    f'hydra.run.dir="{hydra.runtime.output_dir}"', "hydra.output_subdir=null",
@@ -97,14 +96,14 @@ class ReplicaShards(DDPStrategy):
     def model_to_device(self) -> None:
         """Keep this rank's block of the machine's per-replica tensors, then move it to the device
         (which packs the state again)."""
-        machine = self.lightning_module
+        simulation = self.lightning_module.simulation
         for name, dim in REPLICA_ENTRIES.items():
-            tensor = getattr(machine, name)
-            block = replica_block(machine, tensor.data, dim).clone()
+            tensor = getattr(simulation.tensors, name)
+            block = replica_block(simulation.shards, tensor.data, dim).clone()
             if isinstance(tensor, torch.nn.Parameter):
                 tensor.data = block
             else:
-                setattr(machine, name, block)
+                setattr(simulation.tensors, name, block)
         super().model_to_device()
 
     def configure_ddp(self) -> None:
@@ -113,9 +112,9 @@ class ReplicaShards(DDPStrategy):
     def teardown(self) -> None:
         """In the process that started the others: leave the process group once they ended."""
         super().teardown()
-        if isinstance(self._launcher, JobLauncher) and self._launcher.procs:
+        if isinstance(self.launcher, JobLauncher) and self.launcher.procs:
             failed = self.lightning_module.trainer.state.status == TrainerStatus.INTERRUPTED
-            self._launcher.release(failed)
+            self.launcher.release(failed)
             torch.distributed.destroy_process_group()
 
     def setup_optimizers(self, trainer: Any) -> None:
@@ -129,16 +128,16 @@ class ReplicaShards(DDPStrategy):
     def lightning_module_state_dict(self) -> dict[str, Any]:
         """The machine's state_dict with its per-replica entries of the whole run (a collective)."""
         state = super().lightning_module_state_dict()
-        machine = self.lightning_module
-        return {k: whole_replicas(machine, v, REPLICA_ENTRIES[k]) if k in REPLICA_ENTRIES else v
+        shards = self.lightning_module.simulation.shards
+        return {k: whole_replicas(shards, v, REPLICA_ENTRIES[k]) if k in REPLICA_ENTRIES else v
                 for k, v in state.items()}
 
     def optimizer_state(self, optimizer: Optimizer) -> dict[str, Any]:
         """The optimizer's state with the whole run's velocities and every rank's generator and
         noise stream (a collective)."""
         state = super().optimizer_state(optimizer)
-        machine, dims = self.lightning_module, self._velocity_dims()
-        state["state"] = {i: {**entry, "velocity": whole_replicas(machine, entry["velocity"], dims[i])}
+        shards, dims = self.lightning_module.simulation.shards, self._velocity_dims()
+        state["state"] = {i: {**entry, "velocity": whole_replicas(shards, entry["velocity"], dims[i])}
                           for i, entry in state["state"].items()}
         for key in PER_RANK:
             if key in state:
@@ -151,13 +150,13 @@ class ReplicaShards(DDPStrategy):
         """A whole-run checkpoint cut to this rank's block (refused if made with another trainer.devices)."""
         checkpoint = super().load_checkpoint(checkpoint_path, weights_only=weights_only)
         check_devices(checkpoint, self.world_size)
-        machine, dims = self.lightning_module, self._velocity_dims()
+        shards, dims = self.lightning_module.simulation.shards, self._velocity_dims()
         state = checkpoint["state_dict"]
         for key, dim in REPLICA_ENTRIES.items():
-            state[key] = replica_block(machine, state[key], dim).clone()
+            state[key] = replica_block(shards, state[key], dim).clone()
         for optimizer in checkpoint.get("optimizer_states", []):
             for i, entry in optimizer["state"].items():
-                entry["velocity"] = replica_block(machine, entry["velocity"], dims[i]).clone()
+                entry["velocity"] = replica_block(shards, entry["velocity"], dims[i]).clone()
             for key in PER_RANK:
                 if key in optimizer:
                     optimizer[key] = optimizer[key][self.global_rank]
@@ -165,4 +164,4 @@ class ReplicaShards(DDPStrategy):
 
     def _velocity_dims(self) -> list[int]:
         """The replica dimension of each parameter's velocity, in the optimizer's order."""
-        return [REPLICA_DIM[name] for name, _ in self.lightning_module.named_parameters()]
+        return [REPLICA_DIM[name] for name, _ in self.lightning_module.simulation.tensors.named_parameters()]

@@ -8,7 +8,7 @@ import lightning as L
 from lightning.pytorch.callbacks import ProgressBar
 from tqdm.auto import tqdm
 
-from tdlm_lightning.lightning.callbacks.recorder import RunRecorder
+from tdlm_lightning.simulation.reporters.recorder import RunRecorder
 
 
 class MdProgressBar(ProgressBar):
@@ -28,13 +28,13 @@ class MdProgressBar(ProgressBar):
 
     def on_train_start(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
         if self._enabled and trainer.is_global_zero:
-            self._bar = tqdm(total=pl_module.total_steps, initial=pl_module.md_step, unit="step",
+            self._bar = tqdm(total=pl_module.simulation.total_steps, initial=pl_module.simulation.md_step, unit="step",
                              desc="MD", dynamic_ncols=True, file=sys.stderr, smoothing=0.05)
 
     def on_train_batch_end(self, trainer, pl_module, outputs, batch, batch_idx) -> None:
         if self._bar is None:
             return
-        self._bar.update(pl_module.md_step - self._bar.n)
+        self._bar.update(pl_module.simulation.md_step - self._bar.n)
         latest = self.recorder.table.latest
         postfix = {"E/E0": latest("energy_ratio"), "A_sign": latest("test_accuracy_sign"),
                    "A_tanh": latest("test_accuracy_tanh")}

@@ -2,37 +2,45 @@
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Any
+from typing import Any, Protocol
 
-import lightning as L
 import numpy as np
 import torch
 from torch import Tensor
 
 from tdlm_lightning.io.records import MetricsTable
 from tdlm_lightning.io.run_dir import RunDir
-from tdlm_lightning.lightning.sharding import whole_replicas
 from tdlm_lightning.physics.observables import mean_and_sem, sample_means
+from tdlm_lightning.simulation.reporter import SimulationView
+from tdlm_lightning.simulation.sharding import whole_replicas
 
 
-def elapsed(machine: Any, since_step: int) -> float:
-    """MD time from step `since_step` to the machine's step, in whole steps (so equal for every
+class ScalarLogger(Protocol):
+    """Where scalars go besides the table (a Lightning or TensorBoard logger has this method)."""
+
+    def log_metrics(self, metrics: dict[str, float], step: int) -> None: ...
+
+
+def elapsed(view: SimulationView, since_step: int) -> float:
+    """MD time from step `since_step` to the view's step, in whole steps (so equal for every
     waiting time at equal step gaps)."""
-    return (machine.md_step - since_step) * machine.hparams.dt
+    return (view.step - since_step) * view.settings["dt"]
 
 
-class RunRecorder(L.Callback):
-    """Collects rows from the observers, logs them against the MD step, writes metrics.csv.
+class RunRecorder:
+    """Collects rows from the other reporters, logs them against the MD step, writes metrics.csv.
 
-    Observers call `record_replicas` (per-replica values, averaged within samples and then over
-    samples) or `record` (ready statistics). The recorder comes after the observers in the
-    callback list and flushes once per measurement time (one logger call per x-axis step and one
-    atomic rewrite of the tidy file), never per MD step.
+    Reporters call `record_replicas` (per-replica values, averaged within samples and then over
+    samples) or `record` (ready statistics). The recorder is listed after them and flushes once
+    per stop that recorded something (one call of each logger per x-axis step and one atomic
+    rewrite of the tidy file), never per MD step; rank 0 of a shared run alone writes.
     """
 
-    def __init__(self, run_dir: str | Path) -> None:
+    def __init__(self, run_dir: str | Path, loggers: Sequence[ScalarLogger] = ()) -> None:
         self.run_dir = RunDir(run_dir)
+        self.loggers = list(loggers)
         self.table = MetricsTable()
         self._pending: dict[int, dict[str, float]] = {}
         self._dirty = False
@@ -49,38 +57,35 @@ class RunRecorder(L.Callback):
         """A logger-only scalar at an x-axis step of the caller's choice (e.g. a log-time index)."""
         self._pending.setdefault(step, {})[tag] = value
 
-    def record_replicas(self, machine: Any, quantity: str, values: Tensor, layers: list[int],
+    def record_replicas(self, view: SimulationView, quantity: str, values: Tensor, layers: list[int],
                         tag_of_layer: dict[int, str | None], t_w: float = 0.0, t_w_step: int = 0) -> np.ndarray:
         """Per-replica values [R, len(layers)] -> one row per layer; returns [mean, sem] x layers.
 
         `t_w` labels the rows; the time since it is counted from its MD step `t_w_step`. With the
         replicas shared over processes, `values` is this rank's block and the rows are of all of them.
         """
-        per_sample = sample_means(whole_replicas(machine, values), machine.n_samples, machine.n_replicas)
+        per_sample = sample_means(whole_replicas(view.shards, values), view.n_samples, view.n_replicas)
         mean, sem = mean_and_sem(per_sample)
         stats = torch.stack([mean, sem]).double().cpu().numpy()
-        t = elapsed(machine, t_w_step)
+        t = elapsed(view, t_w_step)
         for k, layer in enumerate(layers):
-            self.record(tag_of_layer.get(layer), quantity, layer, t_w, t, machine.md_step,
-                        stats[0, k], stats[1, k], machine.n_samples)
+            self.record(tag_of_layer.get(layer), quantity, layer, t_w, t, view.step,
+                        stats[0, k], stats[1, k], view.n_samples)
         return stats
 
-    def flush(self, trainer: L.Trainer) -> None:
+    def next_step(self, step: int) -> None:
+        return None  # it writes where the others measured
+
+    def report(self, view: SimulationView) -> None:
         """Send pending scalars to every logger and rewrite the tidy file, if anything is new."""
-        if trainer.is_global_zero:
+        if view.shards.rank == 0:
             for step, metrics in sorted(self._pending.items()):
-                for logger in trainer.loggers:
+                for logger in self.loggers:
                     logger.log_metrics(metrics, step=step)
             if self._dirty:
                 self.table.write_csv(self.run_dir.metrics)
         self._pending = {}
         self._dirty = False
-
-    def on_train_start(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
-        self.flush(trainer)
-
-    def on_train_batch_end(self, trainer: L.Trainer, pl_module: L.LightningModule, *args: Any) -> None:
-        self.flush(trainer)
 
     def state_dict(self) -> dict[str, Any]:
         return self.table.state_dict()

@@ -11,40 +11,51 @@ order one process holds it.
 
 Nothing is exchanged between MD steps. The observers gather what they measure, when they
 measure: per-replica values (`whole_replicas`), the whole state where replicas of different
-ranks meet (overlaps, snapshots: `whole_state`). Outside a Trainer, or with one process, every
+ranks meet (overlaps, snapshots: `whole_state`). With one process every
 function here is the identity.
+
+The layout is a `Shards` value (rank, number of processes, and the mean over processes the
+run's driver provides), which a `Simulation` holds: (0, 1) on its own.
 """
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
 from typing import Any
 
-import lightning as L
 import torch
 from torch import Tensor
 
 from tdlm_lightning.physics.state import REPLICA_DIM
 
-__all__ = ["DEVICES_KEY", "REPLICA_ENTRIES", "check_devices", "replica_block", "state_block", "whole_replicas",
-           "whole_state", "world"]
+__all__ = ["DEVICES_KEY", "REPLICA_ENTRIES", "Shards", "check_devices", "replica_block", "state_block",
+           "whole_replicas", "whole_state"]
 
 REPLICA_ENTRIES = {**REPLICA_DIM, "initial_energy": 0}
-"""The machine's per-replica tensors (its state_dict entries) and their replica dimension."""
+"""The machine's per-replica tensors (its tensors' state_dict entries) and their replica dimension."""
 
 DEVICES_KEY = "trainer_devices"
 """The checkpoint entry that records how many processes shared the run."""
 
 
-def world(module: L.LightningModule) -> tuple[int, int]:
-    """(rank, number of processes) of the run `module` is trained in; (0, 1) outside a Trainer."""
-    trainer = module._trainer
-    return (0, 1) if trainer is None else (trainer.global_rank, trainer.world_size)
+def _same(tensor: Tensor) -> Tensor:
+    return tensor
 
 
-def replica_block(module: L.LightningModule, tensor: Tensor, dim: int = 0) -> Tensor:
+@dataclass(frozen=True)
+class Shards:
+    """This process's place among the `size` processes that share a run's replicas; `mean` is the
+    mean of a tensor over them (a collective), as the run's driver computes it."""
+
+    rank: int = 0
+    size: int = 1
+    mean: Callable[[Tensor], Tensor] = _same
+
+
+def replica_block(shards: Shards, tensor: Tensor, dim: int = 0) -> Tensor:
     """This rank's block of a whole-run per-replica `tensor` (a view)."""
-    rank, size = world(module)
+    rank, size = shards.rank, shards.size
     if size == 1:
         return tensor
     if tensor.shape[dim] % size:
@@ -52,10 +63,10 @@ def replica_block(module: L.LightningModule, tensor: Tensor, dim: int = 0) -> Te
     return tensor.chunk(size, dim)[rank]
 
 
-def whole_replicas(module: L.LightningModule, tensor: Tensor, dim: int = 0) -> Tensor:
+def whole_replicas(shards: Shards, tensor: Tensor, dim: int = 0) -> Tensor:
     """Every rank's block of a per-replica `tensor`, joined along `dim` in rank order (a collective:
     every rank calls it at the same point)."""
-    size = world(module)[1]
+    size = shards.size
     if size == 1:
         return tensor
     blocks = [torch.empty_like(tensor, memory_format=torch.contiguous_format) for _ in range(size)]
@@ -63,14 +74,14 @@ def whole_replicas(module: L.LightningModule, tensor: Tensor, dim: int = 0) -> T
     return torch.cat(blocks, dim)
 
 
-def whole_state(module: L.LightningModule, tensors: Sequence[Tensor]) -> tuple[Tensor, ...]:
+def whole_state(shards: Shards, tensors: Sequence[Tensor]) -> tuple[Tensor, ...]:
     """The whole run's S, J_in, J_mid, J_out from every rank's block (a collective)."""
-    return tuple(whole_replicas(module, t, dim) for t, dim in zip(tensors, REPLICA_DIM.values()))
+    return tuple(whole_replicas(shards, t, dim) for t, dim in zip(tensors, REPLICA_DIM.values()))
 
 
-def state_block(module: L.LightningModule, tensors: Sequence[Tensor]) -> tuple[Tensor, ...]:
+def state_block(shards: Shards, tensors: Sequence[Tensor]) -> tuple[Tensor, ...]:
     """This rank's block of a whole-run S, J_in, J_mid, J_out."""
-    return tuple(replica_block(module, t, dim) for t, dim in zip(tensors, REPLICA_DIM.values()))
+    return tuple(replica_block(shards, t, dim) for t, dim in zip(tensors, REPLICA_DIM.values()))
 
 
 def check_devices(checkpoint: dict[str, Any], devices: int) -> None:

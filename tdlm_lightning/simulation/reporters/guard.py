@@ -1,6 +1,7 @@
 """Stop a run whose physics went wrong, before it writes more wrong numbers.
 
-Checked at the end of every integration chunk (so at least every checkpoint interval):
+Checked at every stop of the simulation, the state it starts from included (so at least every
+checkpoint interval):
 - every energy and every state tensor must be finite (else: stop at once);
 - the kinetic temperature must stay inside [kinetic_temperature_min, kinetic_temperature_max]
   for no longer than `window` MD time. The default upper bound is 10x the temperature the
@@ -8,8 +9,8 @@ Checked at the end of every integration chunk (so at least every checkpoint inte
   2 (E(0) + K(0)) / n_dof + T, with T the temperature schedule's highest kT: friction only
   removes energy and the bath adds ~kT per degree of freedom, so a correct trajectory never
   gets there; a dt that is too large does.
-The guard raises `DivergenceError` naming the step, the layer and the likely cause. It sits
-before the checkpoint callback, so the last good checkpoint is never overwritten by a bad state.
+The guard raises `DivergenceError` naming the step, the layer and the likely cause. It is listed
+before the checkpoint, so the last good checkpoint is never overwritten by a bad state.
 """
 
 from __future__ import annotations
@@ -17,11 +18,11 @@ from __future__ import annotations
 import math
 from typing import Any
 
-import lightning as L
 import torch
 
-from tdlm_lightning.lightning.sharding import whole_replicas
-from tdlm_lightning.physics.state import REPLICA_DIM
+from tdlm_lightning.physics.state import REPLICA_DIM, TdlmState
+from tdlm_lightning.simulation.reporter import SimulationView
+from tdlm_lightning.simulation.sharding import whole_replicas
 
 HEADROOM = 10.0
 
@@ -40,7 +41,7 @@ def _layer_names(depth: int) -> dict[str, list[str]]:
             "J_mid": [f"J_{l}" for l in range(2, depth)], "J_out": [f"J_{depth}"]}
 
 
-class DivergenceGuard(L.Callback):
+class DivergenceGuard:
     """Non-finite state or energy: stop now; kinetic temperature out of band too long: stop."""
 
     def __init__(self, kinetic_temperature_max: float | None = None, kinetic_temperature_min: float = 0.0,
@@ -50,55 +51,58 @@ class DivergenceGuard(L.Callback):
         self.window = window
         self.out_of_band_since: float | None = None
 
-    def _upper_bound(self, machine: L.LightningModule) -> float:
+    def _upper_bound(self, view: SimulationView) -> float:
         if self.kinetic_temperature_max is not None:
             return self.kinetic_temperature_max
-        n_dof = sum(p.numel() for p in machine.parameters()) / machine.n_total
-        initial = float(whole_replicas(machine, machine.initial_energy).sum(dim=1).mean())
-        temperature = machine.protocol.highest  # the hottest bath of the temperature schedule
+        n_dof = sum(p.numel() for p in view.state) / view.n_total
+        initial = float(whole_replicas(view.shards, view.initial_energy).sum(dim=1).mean())
+        temperature = view.protocol.highest  # the hottest bath of the temperature schedule
         return HEADROOM * (2 * initial / n_dof + 2 * temperature)
 
-    def on_train_batch_end(self, trainer: L.Trainer, machine: L.LightningModule, *args: Any) -> None:
-        step, names = machine.md_step, _layer_names(machine.hparams.depth)
-        energies = whole_replicas(machine, machine.energies())  # every rank decides alike, so all stop together
+    def next_step(self, step: int) -> None:
+        return None  # it checks wherever the simulation stops
+
+    def report(self, view: SimulationView) -> None:
+        step, names = view.step, _layer_names(view.settings["depth"])
+        energies = whole_replicas(view.shards, view.energies())  # every rank decides alike, so all stop together
         bad = (~torch.isfinite(energies)).any(dim=0)
         if bad.any():
             layers = ", ".join(f"E_{int(l) + 1}" for l in bad.nonzero().flatten())
             raise DivergenceError(f"MD step {step}: energies not finite in layers {layers} (likely cause: non-finite "
                                   "forces from a dt too large or a corrupted state)")
+        state = view.state
         for name, layers in names.items():
-            tensor = getattr(machine, name).detach()
-            per_layer = whole_replicas(machine, _per_layer(tensor.isfinite(), name).all(dim=-1)[None]).all(dim=0)
+            tensor = getattr(state, name)
+            per_layer = whole_replicas(view.shards, _per_layer(tensor.isfinite(), name).all(dim=-1)[None]).all(dim=0)
             if not per_layer.all():
                 which = layers[int((~per_layer).nonzero()[0])] if len(layers) > 1 else layers[0]
                 raise DivergenceError(f"MD step {step}: {which} has non-finite entries (likely cause: dt too large)")
-        self._check_temperature(trainer, machine, names)
+        self._check_temperature(view, names)
 
-    def _check_temperature(self, trainer: L.Trainer, machine: L.LightningModule, names: dict[str, list[str]]) -> None:
-        optimizer = machine.integrator
-        kinetic = float(machine.kinetic_temperature())
-        low, high = self.kinetic_temperature_min, self._upper_bound(machine)
+    def _check_temperature(self, view: SimulationView, names: dict[str, list[str]]) -> None:
+        kinetic = float(view.kinetic_temperature())
+        low, high = self.kinetic_temperature_min, self._upper_bound(view)
         if low <= kinetic <= high and math.isfinite(kinetic):
             self.out_of_band_since = None
             return
         if self.out_of_band_since is None:
-            self.out_of_band_since = machine.time
-        if machine.time - self.out_of_band_since >= self.window:
-            hottest, value = self._hottest_layer(machine, optimizer, names)
+            self.out_of_band_since = view.time
+        if view.time - self.out_of_band_since >= self.window:
+            hottest, value = self._hottest_layer(view, names)
             cause = "dt too large for the forces" if kinetic > high else "the heat bath or friction is misconfigured"
             raise DivergenceError(
-                f"MD step {machine.md_step}: kinetic temperature {kinetic:.4g} outside [{low:.4g}, {high:.4g}] since "
+                f"MD step {view.step}: kinetic temperature {kinetic:.4g} outside [{low:.4g}, {high:.4g}] since "
                 f"t = {self.out_of_band_since:g} (window {self.window:g}); hottest layer {hottest} at {value:.4g}; "
                 f"likely cause: {cause}")
 
     @staticmethod
-    def _hottest_layer(machine: L.LightningModule, optimizer: Any, names: dict[str, list[str]]) -> tuple[str, float]:
+    def _hottest_layer(view: SimulationView, names: dict[str, list[str]]) -> tuple[str, float]:
         best = ("?", -math.inf)
-        mass = machine.hparams.mass
+        mass = view.settings["mass"]
+        velocities: TdlmState = view.velocities()
         for name, layers in names.items():
-            velocity = optimizer.state[getattr(machine, name)]["velocity"]
-            per_layer = _per_layer(velocity.square(), name).mean(dim=-1) * mass
-            per_layer = whole_replicas(machine, per_layer[None]).mean(dim=0)  # equal blocks: the whole run's mean
+            per_layer = _per_layer(getattr(velocities, name).square(), name).mean(dim=-1) * mass
+            per_layer = whole_replicas(view.shards, per_layer[None]).mean(dim=0)  # equal blocks: the whole run's mean
             for label, value in zip(layers, per_layer.tolist()):
                 if value > best[1]:
                     best = (label, value)

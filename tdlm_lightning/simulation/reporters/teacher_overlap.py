@@ -5,7 +5,7 @@ R_l = (1/(N_l N_{l-1})) sum J_l^student J_l^teacher for the weights of every lay
 the teacher's internal representations of the training inputs, for the hidden layers l = 1..L-1
 (quantity "R_S"); layer 0 is the mean over layers. Rows have t_w = 0 and t the MD time; they are
 measured at every step on which any two-time observable is (the log grid from t = 0 and the grid
-after each waiting time). The teacher (`data_scenarios.Boundaries.teacher`) is written to
+after each waiting time). The teacher (a teacher scenario's `Boundaries.teacher`) is written to
 `teacher.npz` in the run directory:
 
     J_in [N, N_0], J_mid [L-2, N, N], J_out [N_L, N]   the teacher's weights J_1..J_L
@@ -17,38 +17,39 @@ from __future__ import annotations
 import io
 from collections.abc import Mapping
 
-import lightning as L
 import numpy as np
 import torch
 
 from tdlm_lightning.io.atomic import atomic_write
-from tdlm_lightning.lightning.callbacks.clocked import ClockedObserver, waiting_time_grids
-from tdlm_lightning.lightning.callbacks.recorder import RunRecorder
 from tdlm_lightning.md.clock import EventClock
 from tdlm_lightning.physics.observables import global_average, teacher_student_overlap
 from tdlm_lightning.physics.state import TdlmState
+from tdlm_lightning.simulation.reporter import SimulationView
+from tdlm_lightning.simulation.reporters.clocked import ClockedReporter, waiting_time_grids
+from tdlm_lightning.simulation.reporters.recorder import RunRecorder
 
 
-class TeacherOverlapMonitor(ClockedObserver):
-    """Measures R_l (weights, layers 1..L) and R^S_l (hidden spins, layers 1..L-1) against the teacher."""
+class TeacherOverlapMonitor(ClockedReporter):
+    """Measures R_l (weights, layers 1..L) and R^S_l (hidden spins, layers 1..L-1) against the
+    teacher of the simulation's boundaries, which it writes to teacher.npz at its first report."""
 
-    def __init__(self, recorder: RunRecorder, points_per_decade: float, waiting: Mapping[float, int]) -> None:
+    def __init__(self, recorder: RunRecorder, total_steps: int, points_per_decade: float,
+                 waiting: Mapping[float, int]) -> None:
         """`waiting` maps each waiting time to its MD step (`RunSteps.waiting`), as for the correlations."""
-        super().__init__()
+        grids = waiting_time_grids(total_steps, points_per_decade, {0.0: 0, **waiting})
+        super().__init__(EventClock(set().union(*(g.steps for g in grids.values()))))
         self.recorder = recorder
-        self.points_per_decade = points_per_decade
-        self.waiting = {0.0: 0, **waiting}
         self.teacher: TdlmState | None = None
 
-    def setup(self, trainer: L.Trainer, pl_module: L.LightningModule, stage: str) -> None:
-        grids = waiting_time_grids(pl_module.total_steps, self.points_per_decade, self.waiting)
-        self.clock = EventClock(set().union(*(g.steps for g in grids.values())))
-        teacher = trainer.datamodule.data.teacher
-        if teacher is None:
-            raise ValueError("the teacher-student overlaps need a teacher scenario's data (data.kind=teacher)")
-        self.teacher = TdlmState(*(t.to(pl_module.S.device) for t in teacher))
-        if trainer.is_global_zero:
-            self._write_teacher()
+    def report(self, view: SimulationView) -> None:
+        if self.teacher is None:
+            teacher = getattr(view.boundaries, "teacher", None)
+            if teacher is None:
+                raise ValueError("the teacher-student overlaps need a teacher scenario's data (data.kind=teacher)")
+            self.teacher = TdlmState(*(t.to(view.images.device) for t in teacher))
+            if view.shards.rank == 0:
+                self._write_teacher()
+        super().report(view)
 
     def _write_teacher(self) -> None:
         t = self.teacher
@@ -58,12 +59,12 @@ class TeacherOverlapMonitor(ClockedObserver):
         atomic_write(self.recorder.run_dir.teacher, lambda f: f.write(buffer.getvalue()))
 
     @torch.no_grad()
-    def measure(self, trainer: L.Trainer, machine: L.LightningModule) -> None:
-        student, teacher = machine.state, self.teacher
+    def measure(self, view: SimulationView) -> None:
+        student, teacher = view.state, self.teacher
         for quantity, pairs in (("R", zip(student.weight_layers(), teacher.weight_layers())),
                                 ("R_S", zip(student.spin_layers(), teacher.spin_layers()))):
             per_layer = [teacher_student_overlap(x.detach(), x_teacher) for x, x_teacher in pairs]
             layers = list(range(len(per_layer) + 1))
             values = torch.stack([global_average(per_layer), *per_layer], dim=1)
             tags = {l: f"{quantity}/{'global' if l == 0 else f'l{l:02d}'}" for l in layers}
-            self.recorder.record_replicas(machine, quantity, values, layers, tags)
+            self.recorder.record_replicas(view, quantity, values, layers, tags)
