@@ -113,28 +113,28 @@ def prepare_config(cfg: DictConfig) -> RunSettings:
     return settings
 
 
-def observers(cfg: DictConfig, steps: RunSteps, simulation: Simulation, recorder: RunRecorder,
+def observers(settings: RunSettings, steps: RunSteps, simulation: Simulation, recorder: RunRecorder,
               checkpoint: MdCheckpoint) -> list[Reporter]:
     """The run's reporters in the order they must run at a shared step: the spawner before the
     correlations (at t_w the snapshot and the t = 0 overlaps are of the fresh replicas), the
     recorder after every measurement (it writes what they recorded), the guard before the
     checkpoint (a bad state never overwrites the last good one) and the checkpoint last (the
     files are never behind it)."""
-    obs, total = cfg.observe, simulation.total_steps
+    obs, total = settings.observe, simulation.total_steps
     reporters: list[Reporter] = [TrainingMonitor(recorder, total, obs.points_per_decade)]
     if steps.spawn is not None:
-        reporters.append(ReplicaSpawner(simulation, cfg.replicas.n_replicas, steps.spawn, recorder,
-                                        cfg.replicas.velocities, lambda: checkpoint.save(BEFORE_SPAWN_CHECKPOINT)))
+        reporters.append(ReplicaSpawner(simulation, settings.replicas.n_replicas, steps.spawn, recorder,
+                                        settings.replicas.velocities, lambda: checkpoint.save(BEFORE_SPAWN_CHECKPOINT)))
     if steps.waiting:
         reporters.append(CorrelationMonitor(recorder, total, obs.points_per_decade, steps.waiting,
                                             spawn_t_w=steps.spawn_t_w, overlap_steps=steps.overlaps,
                                             test_overlaps=obs.test_overlaps))
-    if cfg.data.kind == "teacher":
+    if settings.data.kind == "teacher":
         reporters.append(TeacherOverlapMonitor(recorder, total, obs.points_per_decade, steps.waiting))
     reporters += [RunFigures(recorder, total, steps.spawn_t_w, recorder.loggers), recorder]
-    if cfg.guard.enabled:
-        reporters.append(DivergenceGuard(cfg.guard.kinetic_temperature_max, cfg.guard.kinetic_temperature_min,
-                                         cfg.guard.window))
+    if settings.guard.enabled:
+        reporters.append(DivergenceGuard(settings.guard.kinetic_temperature_max, settings.guard.kinetic_temperature_min,
+                                         settings.guard.window))
     return [*reporters, checkpoint]
 
 
@@ -216,50 +216,50 @@ def build_run(cfg: DictConfig, run_dir: str | Path) -> Run:
         raise
 
 
-def _build(cfg: DictConfig, run_dir: Path, prepared: RunSettings, lock: RunDirLock | None) -> Run:
-    """`build_run` once the run directory is held."""
-    resume = resolve_checkpoint(cfg.ckpt_path, run_dir)
+def _build(cfg: DictConfig, run_dir: Path, settings: RunSettings, lock: RunDirLock | None) -> Run:
+    """`build_run` once the run directory is held; reads the validated `settings`, records `cfg`."""
+    resume = resolve_checkpoint(settings.ckpt_path, run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
-    L.seed_everything(cfg.seed, workers=True, verbose=False)
-    d, m, dyn, rep = cfg.data, cfg.machine, cfg.dynamics, cfg.replicas
-    protocol = prepared.steps.protocol  # a constant kT keeps the machine's hyperparameters as they were
-    datamodule = datamodule_for(prepared.data, n_input=m.n_input, n_output=m.n_output, depth=m.depth,
-                                width=m.width, seed=cfg.seed, dtype=DTYPES[m.dtype])
+    L.seed_everything(settings.seed, workers=True, verbose=False)
+    d, m, dyn, rep = settings.data, settings.machine, settings.dynamics, settings.replicas
+    protocol = settings.steps.protocol  # a constant kT keeps the machine's hyperparameters as they were
+    datamodule = datamodule_for(settings.data, n_input=m.n_input, n_output=m.n_output, depth=m.depth,
+                                width=m.width, seed=settings.seed, dtype=DTYPES[m.dtype])
     simulation = Simulation(
         width=m.width, depth=m.depth, n_train=d.n_train, n_input=m.n_input, n_output=m.n_output,
         n_samples=rep.n_samples, dt=dyn.dt, temperature=dyn.temperature, friction=dyn.friction, mass=dyn.mass,
-        scheme=dyn.scheme, init_velocity=dyn.init_velocity, forces=m.forces, t_max=cfg.t_max, dtype=m.dtype,
-        seed=cfg.seed, backend=m.backend, schedule=None if protocol.constant else protocol.as_dict(),
+        scheme=dyn.scheme, init_velocity=dyn.init_velocity, forces=m.forces, t_max=settings.t_max, dtype=m.dtype,
+        seed=settings.seed, backend=m.backend, schedule=None if protocol.constant else protocol.as_dict(),
     )
     if resume is not None:
-        check_resumable(*resume, simulation, cfg.trainer.devices)
-    if cfg.trainer.cuda_graph_steps:
-        simulation.graphed_steps = GraphedSteps(cfg.trainer.cuda_graph_steps)
+        check_resumable(*resume, simulation, settings.trainer.devices)
+    if settings.trainer.cuda_graph_steps:
+        simulation.graphed_steps = GraphedSteps(settings.trainer.cuda_graph_steps)
     loggers = [TensorBoardLogger(save_dir=str(run_dir), name=TENSORBOARD, version="", default_hp_metric=False)] \
-        if cfg.logger.tensorboard else []
+        if settings.logger.tensorboard else []
     recorder = RunRecorder(run_dir, loggers)
-    checkpoint = MdCheckpoint(simulation, run_dir, cfg.checkpoint.every_steps, cfg.checkpoint.on_signal)
-    machine = ThermalMachine(simulation, observers(cfg, prepared.steps, simulation, recorder, checkpoint))
+    checkpoint = MdCheckpoint(simulation, run_dir, settings.checkpoint.every_steps, settings.checkpoint.on_signal)
+    machine = ThermalMachine(simulation, observers(settings, settings.steps, simulation, recorder, checkpoint))
     callbacks: list[L.Callback] = [Reporting()]  # the reporters, in the order `observers` lists them
-    if cfg.trainer.enable_progress_bar:
+    if settings.trainer.enable_progress_bar:
         callbacks.append(MdProgressBar(recorder))
     callbacks.append(checkpoint)  # its signal handlers and its entries in every checkpoint
     trainer = L.Trainer(
-        accelerator=cfg.trainer.accelerator, devices=cfg.trainer.devices, logger=loggers or False,
-        strategy=ReplicaShards() if cfg.trainer.devices > 1 else "auto", use_distributed_sampler=False,
+        accelerator=settings.trainer.accelerator, devices=settings.trainer.devices, logger=loggers or False,
+        strategy=ReplicaShards() if settings.trainer.devices > 1 else "auto", use_distributed_sampler=False,
         callbacks=callbacks, plugins=[AtomicCheckpointIO()], max_epochs=1, max_steps=-1, limit_val_batches=0, num_sanity_val_steps=0,
-        enable_checkpointing=False, enable_progress_bar=cfg.trainer.enable_progress_bar,
+        enable_checkpointing=False, enable_progress_bar=settings.trainer.enable_progress_bar,
         enable_model_summary=False, deterministic=True, default_root_dir=str(run_dir),
-        **prepared.trainer.options,
+        **settings.trainer.options,
     )
-    info = {"config": OmegaConf.to_container(cfg, resolve=True), "storage_ratio": prepared.storage_ratio,
+    info = {"config": OmegaConf.to_container(cfg, resolve=True), "storage_ratio": settings.storage_ratio,
             "alpha": d.n_train / m.width, "n_steps": simulation.total_steps}
     if rank_zero_only.rank == 0:  # of the processes sharing a run (trainer.devices), rank 0 alone writes
         atomic_write_text(RunDir(run_dir).run_info, json.dumps(info, indent=2))
         if loggers:  # the aging curves of every t_w on one chart, in the Custom Scalars tab
             write_aging_layout(RunDir(run_dir).tensorboard, m.depth)
     return Run(cfg, run_dir, datamodule, machine, recorder, checkpoint, trainer, None if resume is None else resume[0],
-               prepared.steps, lock)
+               settings.steps, lock)
 
 
 def execute(run: Run) -> dict[str, Any]:
