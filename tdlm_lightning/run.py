@@ -113,14 +113,14 @@ def prepare_config(cfg: DictConfig) -> RunSettings:
     return settings
 
 
-def observers(settings: RunSettings, steps: RunSteps, simulation: Simulation, recorder: RunRecorder,
+def observers(settings: RunSettings, simulation: Simulation, recorder: RunRecorder,
               checkpoint: MdCheckpoint) -> list[Reporter]:
     """The run's reporters in the order they must run at a shared step: the spawner before the
     correlations (at t_w the snapshot and the t = 0 overlaps are of the fresh replicas), the
     recorder after every measurement (it writes what they recorded), the guard before the
     checkpoint (a bad state never overwrites the last good one) and the checkpoint last (the
     files are never behind it)."""
-    obs, total = settings.observe, simulation.total_steps
+    obs, steps, total = settings.observe, settings.steps, simulation.total_steps
     reporters: list[Reporter] = [TrainingMonitor(recorder, total, obs.points_per_decade)]
     if steps.spawn is not None:
         reporters.append(ReplicaSpawner(simulation, settings.replicas.n_replicas, steps.spawn, recorder,
@@ -239,7 +239,7 @@ def _build(cfg: DictConfig, run_dir: Path, settings: RunSettings, lock: RunDirLo
         if settings.logger.tensorboard else []
     recorder = RunRecorder(run_dir, loggers)
     checkpoint = MdCheckpoint(simulation, run_dir, settings.checkpoint.every_steps, settings.checkpoint.on_signal)
-    machine = ThermalMachine(simulation, observers(settings, settings.steps, simulation, recorder, checkpoint))
+    machine = ThermalMachine(simulation, observers(settings, simulation, recorder, checkpoint))
     callbacks: list[L.Callback] = [Reporting()]  # the reporters, in the order `observers` lists them
     if settings.trainer.enable_progress_bar:
         callbacks.append(MdProgressBar(recorder))
